@@ -1,0 +1,5 @@
+import sys
+
+from wag_plan.cli import main
+
+sys.exit(main())

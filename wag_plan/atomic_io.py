@@ -1,0 +1,90 @@
+"""Crash-safe file writes and checked checkpoint loads.
+
+Every file the pipeline produces is written to a temporary sibling and then
+renamed over the target, so an interrupted job leaves either the old file or
+the new one, never a half-written one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def _temp_sibling(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Save one array as ``.npy`` atomically (loadable with ``mmap_mode``)."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.save(f, array)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_torch_atomic(path: str | os.PathLike, obj: dict[str, Any]) -> None:
+    """``torch.save`` to a temp file, then rename. ``obj`` must hold only tensors,
+    plain Python containers, strings and numbers so it loads with ``weights_only``."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_torch_checked(path: str | os.PathLike, kind: str) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_torch_atomic` with ``weights_only=True``.
+
+    ``kind`` is the value the checkpoint's ``"kind"`` entry must have (for
+    example ``"slot_encoder"``); a missing file, an unreadable one or one of
+    another kind raises a ``ValueError`` / ``FileNotFoundError`` that names it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # corrupt or foreign file
+        raise ValueError(f"cannot read checkpoint {path}: {err}") from err
+    if not isinstance(obj, dict) or obj.get("kind") != kind:
+        found = obj.get("kind") if isinstance(obj, dict) else type(obj).__name__
+        raise ValueError(f"{path} is a {found!r} checkpoint, expected {kind!r}")
+    return obj
+
+
+def check_config_matches(path: str | os.PathLike, saved: dict[str, Any], requested: dict[str, Any]) -> None:
+    """Refuse a checkpoint whose saved config differs from the requested one, showing both."""
+    if saved != requested:
+        diff = {k: (saved.get(k), requested.get(k)) for k in sorted(set(saved) | set(requested))
+                if saved.get(k) != requested.get(k)}
+        raise ValueError(
+            f"checkpoint {path} was trained with a different config.\n"
+            f"  saved:     {saved}\n  requested: {requested}\n  differing (saved, requested): {diff}"
+        )
