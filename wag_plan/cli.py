@@ -13,6 +13,10 @@ from collections.abc import Sequence
 
 # Modules that define sub-commands, in the order `--help` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
+    "wag_plan.data.cli",
+    "wag_plan.encoders.cli",
+    "wag_plan.training.command",
+    "wag_plan.evaluation.cli",
 )
 
 

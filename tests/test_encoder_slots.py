@@ -1,0 +1,119 @@
+"""Slot encoder: shapes, determinism, decoding, a tiny training run, and the slot cache."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from wag_plan.cli import main
+from wag_plan.encoders import (SlotAutoencoder, SlotEncoderConfig, StaleSlotCacheError, StateEncoder,
+                               encode_dataset, load_encoder, load_slot_cache)
+from wag_plan.encoders.frames import write_random_frames
+from wag_plan.encoders.losses import LossConfig, supervised_loss
+from wag_plan.encoders.slot_attention import pixels_to_tensor, weights_megabytes
+from wag_plan.encoders.training import TrainConfig, train_slot_encoder
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # The machine is shared: one thread keeps these tests predictable (and no slower here).
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+SMALL = SlotEncoderConfig(cnn_channels=16, feat_dim=32, decoder_hidden=32)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("frames")
+    write_random_frames(d, n_train=300, n_val=64, seed=0)
+    return d
+
+
+def test_shapes_determinism_decode(data):
+    torch.manual_seed(0)
+    model = SlotAutoencoder()
+    assert weights_megabytes(model) < 10
+    px = np.load(data / "val" / "pixels.npy")[:6]
+    a = model.encode(pixels=px)
+    assert a.shape == (6, 4, 128) and a.dtype == torch.float32
+    assert torch.equal(a, model.encode(pixels=px))                 # no sampling noise
+    assert torch.allclose(a[2:4], model.encode(pixels=px[2:4]), atol=1e-5)  # no batch coupling
+    recon, masks = model.decode(a)
+    assert recon.shape == (6, 3, 64, 64) and masks.shape == (6, 4, 64, 64)
+    assert torch.allclose(masks.sum(1), torch.ones(6, 64, 64), atol=1e-5)
+    with pytest.raises(ValueError):
+        model.encode(state=np.zeros((1, 7), np.float32))
+
+
+def test_tiny_training_lowers_loss(data, tmp_path):
+    torch.manual_seed(0)
+    model = SlotAutoencoder(SMALL)
+    px = np.load(data / "train" / "pixels.npy")[:16]
+    st = np.load(data / "train" / "state.npy")[:16]
+    from envs import PushTRenderer
+    r = PushTRenderer(64)
+    masks = torch.as_tensor(np.stack([r.mask(s) for s in st]))
+    x = pixels_to_tensor(px)
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    cfg = LossConfig()
+    losses = []
+    cells = torch.arange(0, 1024, 4)  # a quarter of the decoder cells, as in training
+    for _ in range(25):
+        loss = supervised_loss(model(x, cells), x, masks, cfg, 2, cells)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3])
+
+
+def test_train_resume_report_encode_cli(data, tmp_path):
+    out = tmp_path / "enc.pt"
+    cfg = TrainConfig(batch_size=8, val_every=5, val_frames=32, warmup_steps=2)
+    small = SMALL
+    info = train_slot_encoder(data, out, steps=5, cfg=cfg, model_cfg=small, device="cpu", progress=False)
+    assert info["total_steps"] == 5 and -1 <= info["val"]["fg_ari"] <= 1
+    info = train_slot_encoder(data, out, steps=8, cfg=cfg, model_cfg=small, device="cpu", progress=False,
+                              resume=True)
+    assert info["total_steps"] == 8
+    assert out.stat().st_size < 10 * 2 ** 20
+    enc = load_encoder(out)
+    assert isinstance(enc, SlotAutoencoder)
+    js = tmp_path / "r.json"
+    assert main(["encoder-report", "--checkpoint", str(out), "--data", str(data), "--frames", "16",
+                 "--png", str(tmp_path / "r.png"), "--json", str(js)]) == 0
+    rep = json.loads(js.read_text())
+    assert {"fg_ari", "slot_order_consistency", "iou_agent", "iou_block"} <= set(rep)
+    assert (tmp_path / "r.png").stat().st_size > 0
+    assert main(["encode", "--data", str(data), "--checkpoint", str(out), "--batch-size", "100",
+                 "--device", "cpu"]) == 0
+    cache = load_slot_cache(data, enc.encoder_hash())
+    assert cache["train"].shape == (300, 4, 128) and cache["train"].dtype == np.float16
+    px = np.load(data / "val" / "pixels.npy")[:4]
+    assert np.allclose(cache["val"][:4], enc.encode(pixels=px).numpy(), atol=2e-2)
+
+
+def test_stale_cache_refused(data, tmp_path):
+    state_enc = StateEncoder()
+    root = encode_dataset(data, state_enc, batch_size=128, progress=False)
+    meta = json.loads((root / "meta.json").read_text())
+    assert meta["encoder_hash"] == state_enc.encoder_hash() and meta["dtype"] == "float16"
+    cache = load_slot_cache(data, state_enc.encoder_hash())
+    st = np.load(data / "val" / "state.npy")[:3]
+    assert np.allclose(cache["val"][:3], state_enc.encode(state=st).numpy(), atol=2e-2)
+    other = StateEncoder.from_checkpoint({**state_enc.checkpoint(), "config": {"seed": 1}})
+    other = StateEncoder(other.config)
+    assert other.encoder_hash() != state_enc.encoder_hash()
+    with pytest.raises(StaleSlotCacheError, match="no complete slot cache"):
+        load_slot_cache(data, other.encoder_hash())
+    # A cache folder whose meta names another encoder (e.g. copied by hand) is refused too.
+    fake = root.parent / other.encoder_hash()
+    fake.mkdir()
+    (fake / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(StaleSlotCacheError, match="stale"):
+        load_slot_cache(data, other.encoder_hash())

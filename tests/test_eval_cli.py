@@ -1,0 +1,110 @@
+"""`wag-plan evaluate` end to end on a tiny checkpoint: results, resume, videos, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import pytest
+
+from wag_plan.cli import main
+from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from wag_plan.evaluation.testing import write_tiny_checkpoint
+
+FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
+        "--threads", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_scripted_dataset(tmp_path_factory.mktemp("data"),
+                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(dataset, tmp_path_factory):
+    """State encoder + an UNTRAINED tiny WaG predictor + the episode bundle."""
+    return write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt"), dataset, models=("wag",))
+
+
+def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
+    out = tmp_path / "res"
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
+                 "--video", str(tmp_path / "vid"), "--video-episodes", "1", *FAST]) == 0
+    first = json.loads((out / "results.json").read_text())
+    for key in ("mean_success_rate", "std_success_rate", "wall_time_s", "seconds_per_plan", "goal_distance_px"):
+        assert key in first
+    assert first["seeds"][0]["seed"] == 0 and first["seeds"][0]["episodes"] == 3
+    assert len(first["records"]) == 3 and {"start_state", "goal_state", "success_step",
+                                           "final_pos_error_px"} <= set(first["records"][0])
+    assert first["model"] == "wag" and first["planner_budget"] == "8/2/2"
+    assert "success rate" in capsys.readouterr().out
+
+    # The video: observed | decoded-prediction panels only with a decoder; the state encoder has none.
+    videos = sorted((tmp_path / "vid").glob("*.mp4"))
+    assert len(videos) == 1
+    cap = cv2.VideoCapture(str(videos[0]))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == first["records"][0]["steps"] + 1
+    cap.release()
+
+    # Resume: seed 0 is reused, seed 1 computed; results.json covers both.
+    assert main(["evaluate", "--seeds", "0", "1", "--checkpoint", str(checkpoint), "--out", str(out), *FAST]) == 0
+    assert "seed 0: resumed" in capsys.readouterr().out
+    both = json.loads((out / "results.json").read_text())
+    assert [s["seed"] for s in both["seeds"]] == [0, 1]
+    assert both["records"][:3] == first["records"]
+    assert not list(out.rglob("*.tmp"))  # atomic writes leave no temp files
+
+    # Another configuration in the same directory is refused, not mixed.
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
+                 "--proprio-weight", "0.5", *FAST]) == 2
+    assert "another configuration" in capsys.readouterr().err
+
+
+def test_lower_bounds_need_no_model(checkpoint, tmp_path):
+    only_episodes = tmp_path / "ck"
+    only_episodes.mkdir()
+    shutil.copy(checkpoint / "episodes.npz", only_episodes / "episodes.npz")
+    for planner in ("noop", "random"):
+        assert main(["evaluate", "--seeds", "0", "--checkpoint", str(only_episodes), "--planner", planner,
+                     "--out", str(tmp_path / planner), *FAST]) == 0
+        res = json.loads((tmp_path / planner / "results.json").read_text())
+        assert res["model"] == "none" and res["episodes"] == 3
+
+
+def test_bad_input_gives_clear_errors(checkpoint, tmp_path, capsys):
+    def run(ck, *extra):
+        code = main(["evaluate", "--seeds", "0", "--checkpoint", str(ck), "--out", str(tmp_path / "r"),
+                     "--no-resume", *FAST, *extra])
+        return code, capsys.readouterr().err
+
+    code, err = run(tmp_path / "nowhere")
+    assert code == 2 and "not found" in err
+
+    broken = tmp_path / "broken"
+    shutil.copytree(checkpoint, broken)
+    (broken / "wag.pt").unlink()
+    code, err = run(broken)
+    assert code == 2 and "wag.pt" in err and "missing" in err
+
+    (broken / "wag.pt").write_bytes((checkpoint / "wag.pt").read_bytes()[:500])  # partial file
+    code, err = run(broken)
+    assert code == 2 and "cannot read" in err
+
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.encoders import StateEncoder, StateEncoderConfig
+
+    shutil.copy(checkpoint / "wag.pt", broken / "wag.pt")
+    save_torch_atomic(broken / "encoder.pt", StateEncoder(StateEncoderConfig(seed=1)).checkpoint())
+    code, err = run(broken)
+    assert code == 2 and "mismatched" in err
+
+    code, err = run(checkpoint, "--model", "cjepa")
+    assert code == 2 and "cjepa.pt" in err
+
+    code, err = run(checkpoint, "--episodes", "100000")
+    assert code == 2 and "start rows" in err
+
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--planner", "gradient"])

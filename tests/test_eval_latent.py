@@ -1,0 +1,82 @@
+"""The latent planning agent, against a hand-written world-model TEST DOUBLE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wag_plan.evaluation.agents import LatentPlanningAgent
+from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig
+from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.episodes import build_episodes, export_bundle, load_bundle
+from wag_plan.evaluation.loop import run_seed
+from wag_plan.evaluation.planning import make_planner
+from wag_plan.evaluation.protocol import LatentState
+from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from wag_plan.evaluation.testing import KinematicStubModel
+
+PROTOCOL = ProtocolConfig()
+
+
+class StateSpy:
+    name, privileged, observes_state = "spy", False, True
+
+    def __init__(self) -> None:
+        self.requests = []
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def plan(self, request, plan_index):
+        self.requests.append(request)
+        return np.zeros((request.n, PROTOCOL.steps_per_plan, 2))
+
+
+@pytest.fixture(scope="module")
+def request_with_state(tmp_path_factory):
+    data = write_scripted_dataset(tmp_path_factory.mktemp("data"),
+                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))
+    path = tmp_path_factory.mktemp("ckpt") / "episodes.npz"
+    export_bundle(data, path)
+    bundle = load_bundle(path)
+    spy = StateSpy()
+    run_seed(build_episodes(bundle, 0, 6, PROTOCOL.goal_offset), spy, PROTOCOL, bundle.render_size)
+    return spy.requests[1]  # a full, real history
+
+
+def _agent(model, chunk=100_000, budget=PlannerConfig(num_samples=200, num_elites=20, iterations=8)):
+    return LatentPlanningAgent(model, lambda seed: make_planner("cem", budget, seed), LatentCost(), PROTOCOL,
+                               RuntimeConfig(rollout_chunk=chunk))
+
+
+def test_latent_cem_steers_the_model_to_the_goal(request_with_state):
+    req = request_with_state
+    assert req.history_state is not None  # state observations only for observes_state agents
+    model = KinematicStubModel()
+    actions = _agent(model).plan(req, 0)
+    assert actions.shape == (req.n, 25, 2)
+    # In the stub's dynamics the agent ends at start + 100 * sum(actions): the plan must land near the goal.
+    predicted_end = req.history_state[:, -1, :2] + 100 * actions.sum(axis=1)
+    err = np.linalg.norm(predicted_end - req.goal_state[:, :2], axis=1)
+    start_err = np.linalg.norm(req.history_state[:, -1, :2] - req.goal_state[:, :2], axis=1)
+    assert np.all(err < np.maximum(10.0, 0.2 * start_err))
+    # One batched rollout call scores all episodes' candidates at once.
+    assert max(model.rollout_calls) == req.n * 200
+
+
+def test_chunked_rollouts_give_the_same_plan(request_with_state):
+    small, big = KinematicStubModel(), KinematicStubModel()
+    a = _agent(small, chunk=7).plan(request_with_state, 1)
+    b = _agent(big, chunk=100_000).plan(request_with_state, 1)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert max(small.rollout_calls) == 7
+
+
+def test_latent_cost_is_last_step_mse():
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    pred = LatentState(torch.ones(2, 4, 8), torch.zeros(2, 4))
+    goal = LatentState(torch.zeros(2, 4, 8), torch.full((2, 4), 2.0))
+    cost = LatentCost(LatentCostConfig(slot_weight=1.0, proprio_weight=0.5))(pred, goal)
+    torch.testing.assert_close(cost, torch.full((2,), 1.0 + 0.5 * 4.0))

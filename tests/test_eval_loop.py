@@ -1,0 +1,149 @@
+"""The evaluation loop: lower bounds, the oracle, and that planning never sees the simulator."""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+import pytest
+
+from envs import PushTEnv
+from wag_plan.evaluation.agents import NoopAgent
+from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig
+from wag_plan.evaluation.episodes import build_episodes, export_bundle, load_bundle, observation_state
+from wag_plan.evaluation.loop import run_seed
+from wag_plan.evaluation.oracle import OracleAgent, SimulatorPool
+from wag_plan.evaluation.config import OracleCostConfig
+from wag_plan.evaluation.planning import make_planner
+from wag_plan.evaluation.protocol import PlanningLeakError, PlanRequest, PrivilegedPlanRequest
+from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+
+PROTOCOL = ProtocolConfig()
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    data = write_scripted_dataset(tmp_path_factory.mktemp("data"),
+                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=3, episode_length=60))
+    path = tmp_path_factory.mktemp("ckpt") / "episodes.npz"
+    export_bundle(data, path)
+    return load_bundle(path)
+
+
+def _moves(e) -> tuple[float, float, float]:
+    """(agent displacement, block displacement, block turn) from start to goal."""
+    s = observation_state(e.start_sim)
+    return (float(np.linalg.norm(e.goal_state[:2] - s[:2])), float(np.linalg.norm(e.goal_state[2:4] - s[2:4])),
+            float(abs(e.goal_state[4] - s[4])))
+
+
+@pytest.fixture(scope="module")
+def easy_episodes(bundle):
+    """Goals where only the agent moved, 30-110 px: a perfect model must reach them."""
+    eps = build_episodes(bundle, 0, 40, PROTOCOL.goal_offset)
+    easy = [e for e in eps if 30 < _moves(e)[0] < 110 and _moves(e)[1] < 2 and _moves(e)[2] < 0.01]
+    assert len(easy) >= 3
+    return easy[:3]
+
+
+class SpyAgent:
+    """Records what the loop hands to a (non-privileged) agent; plans nothing."""
+
+    name, privileged, observes_state = "spy", False, False
+
+    def __init__(self) -> None:
+        self.requests: list[PlanRequest] = []
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        self.requests.append(request)
+        return np.zeros((request.n, PROTOCOL.steps_per_plan, 2))
+
+
+class CheatingAgent(SpyAgent):
+    """Digs the live envs out of the garbage collector and reads the simulator while planning."""
+
+    def __init__(self, read) -> None:
+        super().__init__()
+        self.read = read
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        envs = [o for o in gc.get_objects() if type(o) is PushTEnv]
+        assert envs
+        for env in envs:
+            self.read(env)
+        return super().plan(request, plan_index)
+
+
+def test_noop_fails_non_trivial_episodes(bundle):
+    eps = build_episodes(bundle, 1, 12, PROTOCOL.goal_offset)
+    out = run_seed(eps, NoopAgent(PROTOCOL), PROTOCOL, bundle.render_size)
+    far = [tr for e, tr in zip(eps, out.traces) if _moves(e)[0] + _moves(e)[1] > 40]
+    assert len(far) >= 5
+    assert all(tr.success_step is None for tr in far)
+    assert all(len(tr.actions) == PROTOCOL.budget_steps for tr in far)  # the full budget, then stop
+    assert len(out.plan_seconds) == PROTOCOL.n_plans == 2
+
+
+def test_oracle_reaches_easy_goals(bundle, easy_episodes):
+    m, s = bundle.meta["action_rel_mean"], bundle.meta["action_rel_std"]
+    budget = PlannerConfig(num_samples=60, num_elites=6, iterations=4)
+    oracle = OracleAgent(lambda seed: make_planner("cem", budget, seed), PROTOCOL, m, s)
+    out = run_seed(easy_episodes, oracle, PROTOCOL, bundle.render_size)
+    assert sum(tr.success_step is not None for tr in out.traces) >= 2
+    noop = run_seed(easy_episodes, NoopAgent(PROTOCOL), PROTOCOL, bundle.render_size)
+    assert all(tr.success_step is None for tr in noop.traces)
+
+
+def test_simulator_costs_do_not_depend_on_the_worker_split(bundle, easy_episodes):
+    rng = np.random.default_rng(0)
+    snaps = np.stack([e.start_sim for e in easy_episodes])
+    goals = np.stack([e.goal_state for e in easy_episodes])
+    actions = rng.normal(0, 0.1, size=(3, 4, 6, 2))
+    one = SimulatorPool(1).costs(snaps, goals, actions, OracleCostConfig())
+    pool = SimulatorPool(2)
+    try:
+        two = pool.costs(snaps, goals, actions, OracleCostConfig())
+    finally:
+        pool.close()
+    np.testing.assert_array_equal(one, two)
+
+
+def test_planner_gets_observations_only(bundle):
+    eps = build_episodes(bundle, 0, 4, PROTOCOL.goal_offset)
+    spy = SpyAgent()
+    run_seed(eps, spy, PROTOCOL, bundle.render_size)
+    assert len(spy.requests) == 2
+    for req in spy.requests:
+        assert type(req) is PlanRequest  # not the privileged kind
+        assert req.history_state is None and req.goal_state is None
+        assert not hasattr(req, "sim_state")
+        for name, value in vars(req).items():
+            assert value is None or isinstance(value, np.ndarray), name
+        assert req.history_pixels.shape == (4, 3, 64, 64, 3) and req.history_pixels.dtype == np.uint8
+        assert req.history_actions.shape == (4, 2, 5, 2)
+    first, second = spy.requests
+    # Episode start: the start frame repeated and zero actions; then a real history.
+    assert np.all(first.history_pixels == first.history_pixels[:, -1:]) and not first.history_actions.any()
+    assert first.steps_left.tolist() == [50] * 4 and second.steps_left.tolist() == [25] * 4
+
+
+@pytest.mark.parametrize("read", [lambda env: env.get_state(), lambda env: env.goal_state[0],
+                                  lambda env: env.world.block.position, lambda env: env.step(np.zeros(2))])
+def test_reading_the_simulator_while_planning_is_caught(bundle, read):
+    eps = build_episodes(bundle, 0, 2, PROTOCOL.goal_offset)
+    with pytest.raises(PlanningLeakError):
+        run_seed(eps, CheatingAgent(read), PROTOCOL, bundle.render_size)
+
+
+def test_requests_refuse_anything_but_arrays(bundle):
+    eps = build_episodes(bundle, 0, 1, PROTOCOL.goal_offset)
+    spy = SpyAgent()
+    run_seed(eps, spy, PROTOCOL, bundle.render_size)
+    fields = vars(spy.requests[0])
+    with pytest.raises(TypeError):
+        PlanRequest(**{**fields, "goal_pixels": PushTEnv()})
+    with pytest.raises(TypeError):
+        PrivilegedPlanRequest(**fields, sim_state=None, true_goal_state=None)

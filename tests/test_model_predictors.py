@@ -1,0 +1,224 @@
+"""Both predictors: rollout shapes and semantics, shape errors, the loss targets, every ablation switch,
+and checkpoints."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from wag_plan.atomic_io import save_torch_atomic
+from wag_plan.model import (CJepaConfig, CJepaPredictor, NormStats, WagConfig, WagPredictor, WindowBatch,
+                            build_predictor, checkpoint_dict, load_predictor)
+from wag_plan.model.tokens import action_index, proprio_index
+
+DIM = 16
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    # Tiny models run fastest on one thread, and a shared machine makes two threads thrash.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+TINY_WAG = dict(slot_dim=DIM, mlp_width=32, proprio_head_width=16)
+TINY_CJEPA = dict(slot_dim=DIM, depth=1, n_heads=2, mlp_width=32)
+
+
+def _history(batch: int, horizon: int = 5, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(batch, 3, 4, DIM, generator=g), torch.randn(batch, 3, 4, generator=g),
+            torch.randn(batch, 2, 10, generator=g), torch.randn(batch, horizon, 10, generator=g))
+
+
+def _window(batch: int = 8, seed: int = 0) -> WindowBatch:
+    g = torch.Generator().manual_seed(seed)
+    return WindowBatch(torch.randn(batch, 6, 4, DIM, generator=g), torch.randn(batch, 6, 4, generator=g),
+                       torch.randn(batch, 5, 10, generator=g))
+
+
+def _models() -> list[torch.nn.Module]:
+    torch.manual_seed(0)
+    return [WagPredictor(WagConfig(**TINY_WAG)).eval(),
+            WagPredictor(WagConfig(**TINY_WAG, beyond_horizon="slide")).eval(),
+            CJepaPredictor(CJepaConfig(**TINY_CJEPA)).eval()]
+
+
+@pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
+def test_rollout_shapes_and_the_given_action_tokens(index: int) -> None:
+    model = _models()[index]
+    slots, proprio, actions, candidates = _history(7, horizon=5)
+    with torch.inference_mode():
+        out = model.rollout(slots, proprio, actions, candidates)
+        proprio_tokens = model.tokenizer.proprio_encoder(out.proprio)
+        action_tokens = model.tokenizer.action_encoder(candidates[:, 1:])
+    assert out.slots.shape == (7, 5, 4, DIM) and out.proprio.shape == (7, 5, 4)
+    assert out.tokens.shape == (7, 5, 6, DIM)
+    torch.testing.assert_close(out.tokens[:, :, :4], out.slots)
+    torch.testing.assert_close(out.tokens[:, :, proprio_index(4)], proprio_tokens)
+    # Predicted frame k carries candidate block k + 1 as its action token: given, never predicted.
+    torch.testing.assert_close(out.tokens[:, :-1, action_index(4)], action_tokens)
+
+
+@pytest.mark.parametrize("index", range(2), ids=["wag", "wag-slide"])
+def test_later_candidate_blocks_do_not_change_earlier_frames(index: int) -> None:
+    model = _models()[index]
+    slots, proprio, actions, candidates = _history(4, horizon=5)
+    changed = candidates.clone()
+    changed[:, 3] += 5.0  # block 3 leads from predicted frame 2 to frame 3
+    with torch.no_grad():
+        a = model.rollout(slots, proprio, actions, candidates)
+        b = model.rollout(slots, proprio, actions, changed)
+    torch.testing.assert_close(a.slots[:, :3], b.slots[:, :3])
+    torch.testing.assert_close(a.proprio[:, :3], b.proprio[:, :3])
+
+
+def test_cjepa_causal_attention_keeps_frames_causal() -> None:
+    torch.manual_seed(0)
+    model = CJepaPredictor(CJepaConfig(**TINY_CJEPA, attention="causal")).eval()
+    slots, proprio, actions, candidates = _history(4, horizon=3)
+    changed = candidates.clone()
+    changed[:, 2] += 5.0
+    with torch.no_grad():
+        a = model.rollout(slots, proprio, actions, candidates)
+        b = model.rollout(slots, proprio, actions, changed)
+    torch.testing.assert_close(a.slots[:, :2], b.slots[:, :2])
+    assert not torch.allclose(a.slots[:, 2], b.slots[:, 2])
+
+
+@pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
+def test_a_shared_history_equals_a_repeated_one(index: int) -> None:
+    model = _models()[index]
+    slots, proprio, actions, candidates = _history(1, horizon=4)
+    candidates = torch.randn(6, 4, 10)
+    with torch.no_grad():
+        shared = model.rollout(slots, proprio, actions, candidates)
+        repeated = model.rollout(slots.expand(6, -1, -1, -1), proprio.expand(6, -1, -1), actions.expand(6, -1, -1),
+                                 candidates)
+    torch.testing.assert_close(shared.slots, repeated.slots)
+    torch.testing.assert_close(shared.proprio, repeated.proprio)
+
+
+def test_rollout_is_differentiable_in_the_candidate_actions() -> None:
+    model = _models()[0]
+    slots, proprio, actions, candidates = _history(3, horizon=5)
+    candidates.requires_grad_(True)
+    out = model.rollout(slots, proprio, actions, candidates)
+    (out.slots[:, -1].pow(2).mean() + out.proprio[:, -1].pow(2).mean()).backward()
+    assert candidates.grad is not None and candidates.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("which, shape, message", [
+    ("slots", (2, 3, 5, DIM), "slots should be 4, is 5"),
+    ("slots", (2, 3, 4, DIM + 1), f"dim should be {DIM}, is {DIM + 1}"),
+    ("slots", (2, 2, 4, DIM), "history should be 3, is 2"),
+    ("proprio", (2, 3, 3), "proprio should be 4, is 3"),
+    ("actions", (2, 3, 10), "history - 1 should be 2, is 3"),
+    ("candidates", (2, 5, 8), "action should be 10, is 8"),
+    ("slots", (3, 3, 4, DIM), "batch must be 1"),
+])
+def test_shape_errors_name_expected_and_given(which: str, shape: tuple[int, ...], message: str) -> None:
+    model = _models()[0]
+    inputs = dict(zip(("slots", "proprio", "actions", "candidates"), _history(2)))
+    inputs[which] = torch.zeros(shape)
+    with pytest.raises(ValueError, match="expected|batch must be") as err:
+        model.rollout(inputs["slots"], inputs["proprio"], inputs["actions"], inputs["candidates"])
+    assert message in str(err.value) and str(shape) in str(err.value)
+
+
+def test_window_shape_errors() -> None:
+    model = WagPredictor(WagConfig(**TINY_WAG))
+    window = _window()
+    with pytest.raises(ValueError, match="frames - 1 should be 5, is 4"):
+        model(WindowBatch(window.slots, window.proprio, window.actions[:, :4]))
+
+
+def test_the_future_loss_targets_slots_and_proprio_only() -> None:
+    # Without masking the history is seen whole, so the training path and the rollout path agree;
+    # the future loss is exactly the slot MSE plus the weighted proprio MSE: no action-token term.
+    torch.manual_seed(0)
+    cfg = WagConfig(**TINY_WAG, masking="none", proprio_loss_weight=0.5)
+    model = WagPredictor(cfg).eval()
+    window = _window()
+    with torch.no_grad():
+        parts = model(window)
+        slots, proprio = model.predict_chunk(window.slots[:, :3], window.proprio[:, :3], window.actions[:, :2],
+                                             window.actions[:, 2:])
+    expected = ((slots - window.slots[:, 3:]) ** 2).mean() + 0.5 * ((proprio - window.proprio[:, 3:]) ** 2).mean()
+    torch.testing.assert_close(parts.futu, expected)
+    assert float(parts.mask) == 0.0
+    assert model.encoder.n_memory == 5  # slots + proprio keep memories; the action token keeps none
+
+
+def test_the_first_history_frame_reaches_the_encoder_unmasked() -> None:
+    torch.manual_seed(0)
+    model = WagPredictor(WagConfig(**TINY_WAG, mask_scope="instance"))
+    window = _window()
+    seen: list[torch.Tensor] = []
+    original = model.encoder.forward
+    model.encoder.forward = lambda frames, graphs: (seen.extend(frames), original(frames, graphs))[1]
+    parts = model(window)
+    tokens = model.tokenizer(window.slots[:, :3], window.proprio[:, :3], window.actions[:, :3])
+    torch.testing.assert_close(seen[0], tokens[:, 0])
+    hidden = (seen[1][:, :4] == model.mask_token.token).all(dim=-1)  # (batch, slots) masked in frame 1
+    assert hidden.sum(dim=1).tolist() == [1] * 8
+    assert float(parts.mask) > 0
+
+
+ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + \
+    [dict(graph="none", masking="random"), dict(graph="none", masking="none")] + \
+    [dict(masking=m) for m in ("centrality", "temporal", "random", "none")] + \
+    [dict(mask_scope=s) for s in ("batch", "instance")] + \
+    [dict(tgnn=False), dict(memory_predictor=False), dict(beyond_horizon="slide"),
+     dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
+
+
+@pytest.mark.parametrize("switches", ABLATIONS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()))
+def test_every_ablation_switch_builds_trains_and_rolls_out(switches: dict) -> None:
+    torch.manual_seed(0)
+    model = WagPredictor(WagConfig(**TINY_WAG, **switches))
+    parts = model(_window())
+    parts.total.backward()
+    assert torch.isfinite(parts.total)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+    with torch.no_grad():
+        out = model.eval().rollout(*_history(3, horizon=5))
+    assert out.slots.shape == (3, 5, 4, DIM) and torch.isfinite(out.slots).all()
+
+
+def test_graph_none_refuses_graph_scored_masking() -> None:
+    with pytest.raises(ValueError, match="graph='none'"):
+        WagConfig(graph="none", masking="centrality")
+
+
+def test_cjepa_trains_one_step() -> None:
+    torch.manual_seed(0)
+    model = CJepaPredictor(CJepaConfig(**TINY_CJEPA))
+    parts = model(_window())
+    parts.total.backward()
+    assert float(parts.mask) > 0 and float(parts.futu) > 0
+
+
+STATS = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4)
+
+
+@pytest.mark.parametrize("cfg", [WagConfig(**TINY_WAG), CJepaConfig(**TINY_CJEPA)], ids=["wag", "cjepa"])
+def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
+    torch.manual_seed(0)
+    model = build_predictor(cfg).eval()
+    path = tmp_path / "best.pt"
+    save_torch_atomic(path, checkpoint_dict(model, STATS, "somehash", epoch=3, val_loss=0.5))
+    loaded = load_predictor(path, requested=cfg)
+    assert loaded.encoder_hash == "somehash" and loaded.epoch == 3 and loaded.stats == STATS
+    assert not loaded.predictor.training
+    history = _history(2, horizon=4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.predictor.rollout(*history).slots, model.rollout(*history).slots)
+    other = WagConfig(**{**TINY_WAG, "mlp_width": 64}) if isinstance(cfg, WagConfig) else \
+        CJepaConfig(**{**TINY_CJEPA, "depth": 2})
+    with pytest.raises(ValueError, match="different config") as err:
+        load_predictor(path, requested=other)
+    assert "saved:" in str(err.value) and "requested:" in str(err.value)

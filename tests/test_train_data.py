@@ -1,0 +1,120 @@
+"""The fake dataset + slot cache helper (docs/FORMATS.md) and the training data layer.
+
+``make_fake_dataset`` is imported by the other predictor tests. Its slots are
+a fixed random nonlinear function of the true state, and the agent moves with
+its actions and pushes the block when close, so a predictor can learn them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wag_plan.data.windows import action_blocks, frame_rows
+from wag_plan.model.normalization import NormStats
+from wag_plan.training.data import SplitWindows, read_slot_cache_meta, resolve_slot_cache
+
+FAKE_HASH = "fakeenc0123"
+
+
+def _episode(rng: np.random.Generator, length: int) -> dict[str, np.ndarray]:
+    agent = rng.uniform(150, 350, 2)
+    block = rng.uniform(200, 300, 2)
+    angle = rng.uniform(0, 2 * np.pi)
+    velocity = np.zeros(2)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "proprio", "action_rel", "action_abs", "sim_state")}
+    for _ in range(length):
+        action = np.clip(rng.normal(0.0, 0.3, 2), -1, 1)
+        rows["state"].append(np.array([*agent, *block, angle % (2 * np.pi), *velocity]))
+        rows["proprio"].append(np.array([*agent, *velocity]))
+        rows["action_rel"].append(action)
+        rows["action_abs"].append(agent + 100 * action)
+        rows["sim_state"].append(np.array([*agent, *block, angle, *velocity, 0.0, 0.0, 0.0]))
+        moved = np.clip(agent + 50 * action, 20, 490)
+        velocity = (moved - agent) * 10
+        if np.linalg.norm(moved - block) < 80:  # push the block along
+            block = np.clip(block + 0.5 * (moved - agent), 20, 490)
+            angle += 0.01 * float(moved[0] - agent[0])
+        agent = moved
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+def _slots(state: np.ndarray, projection: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    features = np.stack([state[:, 0] / 256 - 1, state[:, 1] / 256 - 1, state[:, 2] / 256 - 1,
+                         state[:, 3] / 256 - 1, np.cos(state[:, 4]), np.sin(state[:, 4])], axis=1)
+    slots = np.tanh(np.einsum("nf,kfd->nkd", features, projection))
+    return (slots + 0.01 * rng.normal(size=slots.shape)).astype(np.float16)
+
+
+def make_fake_dataset(root: Path, train_episodes: int = 6, val_episodes: int = 2, length: int = 60,
+                      slot_dim: int = 128, seed: int = 0, encoder_hash: str = FAKE_HASH) -> Path:
+    """A complete dataset directory with one slot cache, exactly as docs/FORMATS.md lays it out."""
+    rng = np.random.default_rng(seed)
+    projection = rng.normal(size=(4, 6, slot_dim)) * 1.5
+    splits = {}
+    stats = None
+    for split, n_episodes in (("train", train_episodes), ("val", val_episodes)):
+        episodes = [_episode(rng, length) for _ in range(n_episodes)]
+        arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+        n = len(arrays["state"])
+        folder = root / split
+        folder.mkdir(parents=True)
+        np.save(folder / "pixels.npy", np.zeros((n, 64, 64, 3), dtype=np.uint8))
+        np.save(folder / "state.npy", arrays["state"].astype(np.float32))
+        np.save(folder / "proprio.npy", arrays["proprio"].astype(np.float32))
+        np.save(folder / "action_rel.npy", arrays["action_rel"].astype(np.float32))
+        np.save(folder / "action_abs.npy", arrays["action_abs"].astype(np.float32))
+        np.save(folder / "sim_state.npy", arrays["sim_state"].astype(np.float64))
+        np.save(folder / "episode_ends.npy", np.cumsum([length] * n_episodes).astype(np.int64))
+        cache = root / "slots" / encoder_hash / split
+        cache.mkdir(parents=True)
+        np.save(cache / "slots.npy", _slots(arrays["state"], projection, rng))
+        splits[split] = {"episodes": n_episodes, "steps": n}
+        if split == "train":
+            stats = {"action_rel_mean": arrays["action_rel"].mean(0).tolist(),
+                     "action_rel_std": arrays["action_rel"].std(0).tolist(),
+                     "proprio_mean": arrays["proprio"].mean(0).tolist(),
+                     "proprio_std": arrays["proprio"].std(0).tolist()}
+    (root / "slots" / encoder_hash / "meta.json").write_text(json.dumps(
+        {"encoder_hash": encoder_hash, "encoder_kind": "fake", "n_slots": 4, "slot_dim": slot_dim,
+         "dtype": "float16"}))
+    (root / "meta.json").write_text(json.dumps(
+        {"format_version": 1, "render_size": 64, "env": {}, "policy": {"name": "fake", "noise": 0.3},
+         "seed": seed, "wag_plan_version": "test", "splits": splits, "stats": stats}))
+    return root
+
+
+def test_windows_read_the_rows_of_their_frames(tmp_path: Path) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=1, length=40)
+    meta = json.loads((root / "meta.json").read_text())
+    stats = NormStats.from_dataset_meta(meta, frameskip=5)
+    cache = read_slot_cache_meta(resolve_slot_cache(root, "auto"), 4, 128)
+    windows = SplitWindows(root, cache, "train", n_frames=6, frameskip=5, stats=stats)
+    assert len(windows) == 2 * (40 - 25)  # a window spans 26 rows and never crosses an episode end
+    batch = windows.batch(np.array([0, 16]))
+    starts = windows.starts[[0, 16]]
+    rows = frame_rows(starts, 6, 5)
+    slots = np.load(root / "slots" / FAKE_HASH / "train" / "slots.npy")
+    np.testing.assert_allclose(batch.slots.numpy(), slots[rows].astype(np.float32))
+    proprio = np.load(root / "train" / "proprio.npy")
+    np.testing.assert_allclose(batch.proprio.numpy(), stats.normalize_proprio(proprio[rows]), rtol=1e-5, atol=1e-5)
+    blocks = action_blocks(np.load(root / "train" / "action_rel.npy"), starts, 6, 5)
+    assert batch.actions.shape == (2, 5, 10)
+    np.testing.assert_allclose(stats.denormalize_actions(batch.actions.numpy()), blocks, atol=1e-5)
+
+
+def test_slot_cache_resolution_and_checks(tmp_path: Path) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=1, val_episodes=1, length=30)
+    assert resolve_slot_cache(root, FAKE_HASH).name == FAKE_HASH
+    with pytest.raises(FileNotFoundError, match="no complete slot cache"):
+        resolve_slot_cache(root, "otherhash")
+    with pytest.raises(ValueError, match="n_slots, slot_dim"):
+        read_slot_cache_meta(root / "slots" / FAKE_HASH, 4, 64)
+    second = root / "slots" / "secondhash"
+    second.mkdir()
+    (second / "meta.json").write_text(json.dumps({"encoder_hash": "secondhash"}))
+    with pytest.raises(ValueError, match="exactly one complete slot cache"):
+        resolve_slot_cache(root, "auto")

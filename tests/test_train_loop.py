@@ -1,0 +1,111 @@
+"""`wag-plan train` on a tiny fake dataset: learning, exact resume, checkpoints, logs, refusals."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from test_train_data import FAKE_HASH, make_fake_dataset
+from wag_plan.cli import main
+from wag_plan.model import WagConfig, load_predictor
+from wag_plan.model.checkpoint import build_predictor
+from wag_plan.model.normalization import NormStats
+from wag_plan.training.config import TrainConfig
+from wag_plan.training.data import SplitWindows, read_slot_cache_meta, resolve_slot_cache
+from wag_plan.training.distributed import Distributed
+from wag_plan.training.loop import TrainOptions, evaluate, train
+
+TINY = WagConfig(mlp_width=32)
+TINY_FLAGS = ["--mlp-width", "32", "--no-progress", "--device", "cpu"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    # Tiny models run fastest on one thread, and a shared machine makes two threads thrash.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fake_dataset(tmp_path_factory.mktemp("fake") / "data")
+
+
+def _options(data_dir: Path, out: Path, epochs: int, resume: bool = False, **train: float) -> TrainOptions:
+    return TrainOptions(data_dir=data_dir, out_dir=out, model=TINY,
+                        train=TrainConfig(epochs=epochs, batch_size=32, **train), device="cpu", resume=resume,
+                        progress=False)
+
+
+def test_a_tiny_run_lowers_the_validation_loss(data_dir: Path, tmp_path: Path) -> None:
+    summary = train(_options(data_dir, tmp_path / "run", epochs=4, lr_predictor=2e-3, lr_proprio=2e-3))
+    # The freshly initialised model's validation loss, measured the same way.
+    torch.manual_seed(0)
+    fresh = build_predictor(TINY)
+    stats = NormStats.from_dataset_meta(json.loads((data_dir / "meta.json").read_text()), 5)
+    val = SplitWindows(data_dir, read_slot_cache_meta(resolve_slot_cache(data_dir, "auto"), 4, 128), "val", 6, 5,
+                       stats)
+    before = evaluate(fresh, val, 32, Distributed(0, 1, torch.device("cpu")), seed=0)[0]
+    assert summary.best_val_loss < 0.7 * before
+    assert summary.history[-1]["val_loss"] < summary.history[0]["val_loss"]
+
+
+def test_resume_continues_exactly(data_dir: Path, tmp_path: Path) -> None:
+    straight = train(_options(data_dir, tmp_path / "straight", epochs=3))
+    train(_options(data_dir, tmp_path / "split", epochs=2))
+    resumed = train(_options(data_dir, tmp_path / "split", epochs=3, resume=True))
+    keys = ("train_loss", "val_loss", "val_mask", "val_futu")
+    assert [[row[k] for k in keys] for row in resumed.history] == [[row[k] for k in keys] for row in straight.history]
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[name], b[name]) for name in a)
+
+
+def test_cli_run_writes_checkpoints_and_logs(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "cli"
+    assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "2", "--batch-size", "32",
+                 *TINY_FLAGS]) == 0
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert summary.startswith("wag-plan train: wag predictor, 2/2 epochs") and "best.pt" in summary
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    log = json.loads((out / "log.json").read_text())
+    assert log["data"]["encoder_hash"] == FAKE_HASH and len(log["epochs"]) == 2
+    best = torch.load(out / "best.pt", weights_only=True)
+    assert best["kind"] == "predictor" and best["config"] == TINY.to_dict() and "training" not in best
+    assert len(best["norm_stats"]["action_mean"]) == 10 and len(best["norm_stats"]["proprio_std"]) == 4
+    loaded = load_predictor(out / "best.pt", requested=TINY)
+    assert loaded.epoch == log["best_epoch"] and loaded.encoder_hash == FAKE_HASH
+
+    # The same --out again without --resume is refused; a resume asking for another model is refused.
+    assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "2", "--batch-size", "32",
+                 *TINY_FLAGS]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "3", "--batch-size", "32",
+                 *TINY_FLAGS, "--masking", "temporal", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "different config" in err and "'masking': ('centrality', 'temporal')" in err
+
+
+def test_cli_refuses_flags_of_the_other_predictor_and_a_too_small_split(data_dir: Path, tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    assert main(["train", "--data", str(data_dir), "--predictor", "cjepa", "--graph", "knn", *TINY_FLAGS]) == 2
+    assert "--graph do not apply to --predictor cjepa" in capsys.readouterr().err
+    assert main(["train", "--data", str(data_dir), "--out", str(tmp_path / "x"), "--batch-size", "100000",
+                 *TINY_FLAGS]) == 2
+    assert "fewer than one batch" in capsys.readouterr().err
+
+
+def test_cjepa_trains_through_the_cli(data_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cjepa"
+    assert main(["train", "--data", str(data_dir), "--predictor", "cjepa", "--out", str(out), "--epochs", "1",
+                 "--batch-size", "64", "--depth", "1", "--heads", "4", "--mlp-width", "64", "--no-progress",
+                 "--device", "cpu"]) == 0
+    assert load_predictor(out / "best.pt").raw["config"]["predictor"] == "cjepa"

@@ -1,0 +1,110 @@
+"""Sub-commands ``train-encoder``, ``encoder-report`` and ``encode``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+
+import torch
+
+from wag_plan.atomic_io import save_torch_atomic, write_json_atomic
+
+
+def _threads(args: argparse.Namespace) -> None:
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+
+
+def _train(args: argparse.Namespace) -> int:
+    _threads(args)
+    if args.kind == "state":
+        from wag_plan.encoders.state_encoder import StateEncoder, StateEncoderConfig
+        enc = StateEncoder(StateEncoderConfig(seed=args.seed))
+        save_torch_atomic(args.out, enc.checkpoint({"objective": "state"}))
+        print(f"wrote state encoder {args.out} (hash {enc.encoder_hash()}); it has nothing to train")
+        return 0
+    from wag_plan.encoders.training import TrainConfig, train_slot_encoder
+    if args.steps is None and args.minutes is None:
+        raise ValueError("give --minutes and/or --steps")
+    cfg = TrainConfig(seed=args.seed)
+    if args.batch_size:
+        cfg = replace(cfg, batch_size=args.batch_size)
+    if args.val_every:
+        cfg = replace(cfg, val_every=args.val_every)
+    info = train_slot_encoder(args.data, args.out, objective=args.kind, steps=args.steps, minutes=args.minutes,
+                              cfg=cfg, resume=args.resume, device=args.device)
+    v = info["val"]
+    print(f"best checkpoint {args.out}: step {info['step']} ({info['train_s'] / 60:.1f} min) "
+          f"fg_ari {v['fg_ari']:.3f} iou agent {v['iou_agent']:.3f} block {v['iou_block']:.3f} "
+          f"order {v['slot_order_consistency']:.3f}; trained {info['total_steps']} steps in all")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    _threads(args)
+    from wag_plan.encoders.loading import load_encoder
+    from wag_plan.encoders.report import report
+    res = report(load_encoder(args.checkpoint), args.data, n_frames=args.frames, png=args.png)
+    for k, v in res.items():
+        print(f"  {k:28s} {v:.4f}" if isinstance(v, float) else f"  {k:28s} {v}")
+    if args.json:
+        write_json_atomic(args.json, res)
+    if args.png and "fg_ari" in res:
+        print(f"wrote {args.png}: rows = frames; columns = input, recon, truth, attention argmax, "
+              "decoder argmax, decoder alpha of slot 0..3")
+    return 0
+
+
+def _encode(args: argparse.Namespace) -> int:
+    _threads(args)
+    from wag_plan.encoders.loading import load_encoder
+    from wag_plan.encoders.slot_cache import encode_dataset
+    from wag_plan.encoders.training import resolve_device
+    enc = load_encoder(args.checkpoint, device=resolve_device(args.device))
+    t = time.monotonic()
+    root = encode_dataset(args.data, enc, batch_size=args.batch_size)
+    meta = json.loads((root / "meta.json").read_text())
+    n = sum(meta["rows"].values())
+    print(f"slot cache {root} ({n} frames, encoder {meta['encoder_hash']}) ready in {time.monotonic() - t:.1f} s")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train-encoder", help="train the object-centric slot encoder (or write the state one)")
+    p.add_argument("--data", required=False, help="dataset folder (docs/FORMATS.md); not needed for --kind state")
+    p.add_argument("--out", required=True, help="checkpoint to write (best validation score)")
+    p.add_argument("--kind", choices=("supervised", "unsupervised", "state"), default="supervised")
+    p.add_argument("--minutes", type=float, help="wall-clock budget of this invocation")
+    p.add_argument("--steps", type=int, help="total number of training steps")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--val-every", type=int, help="steps between validations (default 250)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT.state.pt")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.set_defaults(func=_train_checked)
+
+    p = subparsers.add_parser("encoder-report", help="decomposition metrics and a PNG of an encoder")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", help="dataset folder (val split); default: random poses")
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--png")
+    p.add_argument("--json")
+    p.add_argument("--threads", type=int)
+    p.set_defaults(func=_report)
+
+    p = subparsers.add_parser("encode", help="cache the slots of every frame of a dataset")
+    p.add_argument("--data", required=True)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="auto")
+    p.add_argument("--threads", type=int)
+    p.set_defaults(func=_encode)
+
+
+def _train_checked(args: argparse.Namespace) -> int:
+    if args.kind != "state" and not args.data:
+        raise ValueError("--data is required to train a slot encoder")
+    return _train(args)

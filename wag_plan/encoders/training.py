@@ -1,0 +1,204 @@
+"""Training loop of the slot encoder: time / step budget, validation, best checkpoint, resume.
+
+``out`` receives the best checkpoint so far (by :func:`metrics.validation_score` on
+held-out val frames); ``out`` + ``.state.pt`` holds the latest model, optimiser and
+counters so ``resume=True`` continues where an interrupted run stopped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
+from wag_plan.encoders.frames import FrameSplit
+from wag_plan.encoders.losses import LossConfig, supervised_loss, unsupervised_loss
+from wag_plan.encoders.metrics import decomposition_metrics, validation_score
+from wag_plan.encoders.slot_attention import SlotAutoencoder, SlotEncoderConfig, pixels_to_tensor
+
+STATE_SUFFIX = ".state.pt"
+TRAIN_STATE_KIND = "slot_encoder_train_state"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 32
+    lr: float = 2e-3
+    warmup_steps: int = 50
+    lr_decay_steps: int = 20000     # lr halves every this many steps after warm-up (smooth)
+    grad_clip: float = 1.0
+    decode_fraction: float = 0.25   # decoder cells reconstructed per step (random; the decoder is pixel-wise)
+    val_every: int = 250
+    val_frames: int = 512
+    seed: int = 0
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but CUDA is not available")
+    return torch.device(name)
+
+
+def _lr_at(step: int, cfg: TrainConfig) -> float:
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+    decay = 0.5 ** (max(0, step - cfg.warmup_steps) / cfg.lr_decay_steps)
+    return cfg.lr * warm * decay
+
+
+@torch.inference_mode()
+def predict_masks(model: SlotAutoencoder, pixels: np.ndarray, batch_size: int = 256,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pixels (B, H, W, 3) uint8 -> attention masks (B, S, H, W) float16 (the slots' last attention,
+    bilinearly upsampled to the frame), decoder alpha masks (B, S, H, W) float16, recon (B, H, W, 3) uint8."""
+    was = model.training
+    model.eval()
+    attn, masks, recons = [], [], []
+    size = model.config.image_size
+    for i in range(0, len(pixels), batch_size):
+        x = pixels_to_tensor(pixels[i:i + batch_size], model.device)
+        slots, logits = model.encode_tensor(x)
+        up = F.interpolate(logits, size=(size, size), mode="bilinear", align_corners=False).softmax(1)
+        recon, m = model.decode(slots)
+        attn.append(up.half().cpu().numpy())
+        masks.append(m.half().cpu().numpy())
+        recons.append(((recon.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy())
+    model.train(was)
+    return np.concatenate(attn), np.concatenate(masks), np.concatenate(recons)
+
+
+def evaluate(model: SlotAutoencoder, pixels: np.ndarray, masks: np.ndarray) -> dict[str, Any]:
+    """Metrics of the attention masks (which slot holds each pixel: the binding the planner relies on)
+    and, prefixed ``dec_``, of the decoder's alpha masks (what ``decode(slots)`` draws from slots alone)."""
+    attn, dec, recon = predict_masks(model, pixels)
+    res = decomposition_metrics(masks, attn)
+    res["score"] = validation_score(res)
+    d = decomposition_metrics(masks, dec)
+    res.update({f"dec_{k}": v for k, v in d.items() if k != "n_frames"})
+    res["dec_score"] = validation_score(d)
+    res["recon_mse"] = float((((recon.astype(np.float32) - pixels) / 127.5) ** 2).mean())
+    return res
+
+
+def _val_rows(n: int, k: int) -> np.ndarray:
+    # Evenly spaced rows: spread over all val episodes, the same set every time.
+    return np.unique(np.linspace(0, n - 1, num=min(n, k)).round().astype(np.int64))
+
+
+def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "supervised",
+                       steps: int | None = None, minutes: float | None = None,
+                       cfg: TrainConfig = TrainConfig(), model_cfg: SlotEncoderConfig | None = None,
+                       resume: bool = False, device: str = "auto", progress: bool = True) -> dict[str, Any]:
+    """Train until ``steps`` total steps or ``minutes`` of wall clock (this call), whichever first.
+
+    Returns the training info of the best checkpoint (also stored in it under ``info``).
+    """
+    if steps is None and minutes is None:
+        raise ValueError("give a budget: steps and/or minutes")
+    out = Path(out)
+    state_path = out.with_name(out.name + STATE_SUFFIX)
+    dev = resolve_device(device)
+    train, val = FrameSplit(data_dir, "train"), FrameSplit(data_dir, "val")
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError(f"{data_dir}: train and val splits must both be non-empty")
+    model_cfg = model_cfg or SlotEncoderConfig(objective=objective, image_size=train.size)
+    if model_cfg.objective != objective:
+        model_cfg = replace(model_cfg, objective=objective)
+    if model_cfg.image_size != train.size:
+        raise ValueError(f"dataset frames are {train.size} px, encoder expects {model_cfg.image_size}")
+
+    torch.manual_seed(cfg.seed)
+    model = SlotAutoencoder(model_cfg).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng(cfg.seed)
+    step, trained_s, best_score, history = 0, 0.0, -math.inf, []
+    if resume and state_path.is_file():
+        st = load_torch_checked(state_path, TRAIN_STATE_KIND)
+        check_config_matches(state_path, st["config"], asdict(model_cfg))
+        model.load_state_dict(st["state_dict"])
+        opt.load_state_dict(st["optimizer"])
+        step, trained_s, best_score, history = st["step"], st["trained_s"], st["best_score"], list(st["history"])
+        rng = np.random.default_rng([cfg.seed, step])   # fresh but reproducible stream after a resume
+    elif resume:
+        print(f"no training state at {state_path}: starting from scratch")
+
+    vrows = _val_rows(len(val), cfg.val_frames)
+    vpix, _, vmasks = val.batch(vrows)
+    supervised = objective == "supervised"
+    t_start = time.monotonic()
+    deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
+    target = steps if steps is not None else None
+    bar = tqdm(total=target, initial=step if target else 0, disable=not progress, desc=f"train {objective}",
+               unit="step", dynamic_ncols=True)
+    best_info: dict[str, Any] = {}
+
+    def validate_and_save() -> None:
+        nonlocal best_score, best_info
+        m = evaluate(model, vpix, vmasks)
+        now_s = trained_s + time.monotonic() - t_start
+        entry = {"step": step, "train_s": round(now_s, 1), **{k: m[k] for k in
+                 ("score", "fg_ari", "iou_agent", "iou_block", "iou_goal_zone", "slot_order_consistency",
+                  "dec_score", "dec_fg_ari", "dec_iou_agent", "dec_iou_block", "recon_mse")}}
+        history.append(entry)
+        bar.write(f"[val] step {step} t={now_s / 60:.1f} min score {m['score']:.3f} fg_ari {m['fg_ari']:.3f} "
+                  f"iou agent {m['iou_agent']:.3f} block {m['iou_block']:.3f} goal {m['iou_goal_zone']:.3f} "
+                  f"order {m['slot_order_consistency']:.3f} | decoder fg_ari {m['dec_fg_ari']:.3f} iou agent "
+                  f"{m['dec_iou_agent']:.3f} block {m['dec_iou_block']:.3f} | mse {m['recon_mse']:.4f}")
+        if m["score"] > best_score:
+            best_score = m["score"]
+            best_info = {"objective": objective, "step": step, "train_s": round(now_s, 1),
+                         "val": {k: v for k, v in m.items() if isinstance(v, (int, float, bool))},
+                         "train_config": asdict(cfg), "data_dir": str(data_dir)}
+            save_torch_atomic(out, model.checkpoint(best_info))
+        save_torch_atomic(state_path, {"kind": TRAIN_STATE_KIND, "config": asdict(model_cfg),
+                                       "state_dict": model.state_dict(), "optimizer": opt.state_dict(),
+                                       "step": step, "trained_s": now_s, "best_score": best_score,
+                                       "history": history})
+
+    model.train()
+    last_val = step
+    n_cells = model_cfg.decoder_grid ** 2
+    cell_gen = torch.Generator().manual_seed(cfg.seed + step)
+    while (target is None or step < target) and time.monotonic() < deadline:
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, cfg)
+        px, _, masks = train.batch(rng.integers(0, len(train), cfg.batch_size), with_masks=supervised)
+        x = pixels_to_tensor(px, dev)
+        cells = None
+        if cfg.decode_fraction < 1.0:
+            cells = torch.randperm(n_cells, generator=cell_gen)[:max(1, int(cfg.decode_fraction * n_cells))]
+            cells = cells.sort().values.to(dev)
+        outp = model(x, cells)
+        p = model_cfg.decoder_patch
+        if supervised:
+            losses = supervised_loss(outp, x, torch.as_tensor(masks, device=dev), cfg.loss, p, cells)
+        else:
+            losses = unsupervised_loss(outp, x, cfg.loss, p, cells)
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        bar.update(1)
+        if step % 10 == 0:
+            bar.set_postfix({k: f"{float(v.detach()):.4f}" for k, v in losses.items()})
+        if step - last_val >= cfg.val_every:
+            validate_and_save()
+            last_val = step
+    if step != last_val or not history:
+        validate_and_save()
+    bar.close()
+    if not best_info:  # resumed run whose earlier best is still the best
+        best_info = load_torch_checked(out, "slot_encoder")["info"]
+    best_info = dict(best_info, total_steps=step, total_train_s=round(trained_s + time.monotonic() - t_start, 1))
+    return best_info

@@ -1,0 +1,138 @@
+"""Planning agents: the lower bounds (noop, random) and the latent world-model planner.
+
+Every agent receives a :class:`~wag_plan.evaluation.protocol.PlanRequest` (arrays of
+observations only) and returns relative env actions ``(n, steps, 2)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
+from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
+
+PlannerFactory = Callable[[int], Any]
+"""seed -> a fresh ``planners`` optimiser."""
+
+
+def plan_seed(seed: int, plan_index: int) -> int:
+    """One independent planner seed per (evaluation seed, plan of the episode)."""
+    return int(seed) * 1_000 + int(plan_index)
+
+
+class NoopAgent:
+    """Zero relative actions: the PD target is the agent's own position (a lower bound)."""
+
+    name = "noop"
+    privileged = False
+    observes_state = False
+
+    def __init__(self, protocol: ProtocolConfig) -> None:
+        self.steps = protocol.steps_per_plan
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        return np.zeros((request.n, self.steps, 2))
+
+
+class RandomAgent:
+    """Random relative actions drawn from the data's action statistics, N(mean, std) per step.
+
+    The same draw for an episode whichever other episodes share its batch: the
+    stream is named by (seed, plan index, episode index).
+    """
+
+    name = "random"
+    privileged = False
+    observes_state = False
+
+    def __init__(self, protocol: ProtocolConfig, action_mean: np.ndarray, action_std: np.ndarray) -> None:
+        self.steps = protocol.steps_per_plan
+        self.mean = np.asarray(action_mean, dtype=np.float64).reshape(2)
+        self.std = np.asarray(action_std, dtype=np.float64).reshape(2)
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        out = np.empty((request.n, self.steps, 2))
+        for row, pid in enumerate(request.problem_ids):
+            rng = np.random.default_rng([self.seed, plan_index, int(pid)])
+            out[row] = self.mean + self.std * rng.standard_normal((self.steps, 2))
+        return out
+
+
+class LatentPlanningAgent:
+    """CEM (or another ``planners`` optimiser) in the latent space of a world model.
+
+    Per plan: encode the observed history and the goal once, then score every
+    candidate of every episode in chunked batched rollouts (50 episodes x 300
+    samples = 15,000 candidates per CEM iteration) with the cost of the LAST
+    predicted step.
+    """
+
+    privileged = False
+
+    def __init__(self, model: LatentWorldModel, planner_factory: PlannerFactory, cost: LatentCost,
+                 protocol: ProtocolConfig, runtime: RuntimeConfig = RuntimeConfig(), name: str = "latent") -> None:
+        if model.frameskip != protocol.frameskip:
+            raise ValueError(f"the model was trained at frameskip {model.frameskip}, the protocol uses "
+                             f"{protocol.frameskip}")
+        if model.history_len > protocol.history_len:
+            raise ValueError(f"the model needs {model.history_len} history frames, the protocol gives "
+                             f"{protocol.history_len}")
+        self.model, self.planner_factory, self.cost = model, planner_factory, cost
+        self.protocol, self.runtime, self.name = protocol, runtime, name
+        self.observes_state = bool(model.observes_state)
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def _encode(self, request: PlanRequest) -> tuple[LatentState, Tensor, LatentState]:
+        th = self.model.history_len
+        hist_state = request.history_state[:, -th:] if self.observes_state else None
+        goal_state = request.goal_state[:, None] if self.observes_state else None
+        history = self.model.encode(request.history_pixels[:, -th:], request.history_proprio[:, -th:], hist_state)
+        goal = self.model.encode(request.goal_pixels[:, None], request.goal_proprio[:, None], goal_state)
+        hist_actions = self.model.normalize_actions(request.history_actions[:, -(th - 1):])
+        return history, hist_actions, goal.take_time(0)
+
+    def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState) -> Callable[[Tensor], Tensor]:
+        """The batched cost ``actions (P, N, H, A) -> (P, N)`` for the ``planners`` package."""
+        chunk = self.runtime.rollout_chunk
+
+        def cost(actions: Tensor) -> Tensor:
+            p, n, h, a = actions.shape
+            flat = actions.reshape(p * n, h, a).to(self.model.device, torch.float32)
+            out = []
+            for r0 in range(0, p * n, chunk):
+                r1 = min(r0 + chunk, p * n)
+                problem = torch.arange(r0, r1, device=flat.device) // n
+                hist = LatentState(history.slots[problem], history.proprio[problem])
+                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1])
+                last = pred.take_time(-1)
+                out.append(self.cost(last, LatentState(goal.slots[problem], goal.proprio[problem])))
+            return torch.cat(out).reshape(p, n).to(actions.device)
+
+        return cost
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        proto = self.protocol
+        with torch.inference_mode():
+            history, hist_actions, goal = self._encode(request)
+            planner = self.planner_factory(plan_seed(self.seed, plan_index))
+            init = torch.zeros(request.n, proto.horizon, proto.action_dim, device=self.model.device)
+            plan = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
+                                    problem_ids=[int(i) for i in request.problem_ids])
+            actions = self.model.denormalize_actions(plan.actions)  # (n, H, f, 2)
+        return actions.reshape(request.n, proto.horizon * proto.frameskip, 2)

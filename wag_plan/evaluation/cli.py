@@ -1,0 +1,91 @@
+"""``wag-plan evaluate`` and ``wag-plan export-episodes``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig,
+                                        PlannerConfig, ProtocolConfig, RuntimeConfig)
+
+_DEFAULT_PROTOCOL = ProtocolConfig()
+_DEFAULT_COST = LatentCostConfig()
+_DEFAULT_BUDGET = PlannerConfig()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="plan on held-out start/goal pairs and report the success rate",
+        description="Evaluate planning success on PushT with the published protocol: per seed, "
+                    f"{_DEFAULT_PROTOCOL.episodes_per_seed} start/goal pairs {_DEFAULT_PROTOCOL.goal_offset} steps "
+                    f"apart, a {_DEFAULT_PROTOCOL.budget_steps}-step budget, success (20 px over agent + block, "
+                    "pi/9) at any step.")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/pusht"),
+                   help="directory with encoder.pt, wag.pt / cjepa.pt and episodes.npz")
+    p.add_argument("--episodes-file", type=Path, default=None, help="episode bundle (default: CHECKPOINT/episodes.npz)")
+    p.add_argument("--episodes", type=int, default=_DEFAULT_PROTOCOL.episodes_per_seed, help="episodes per seed")
+    p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
+                   help="cem | mppi | icem | shooting (random shooting), or the model-free lower bounds "
+                        "random (random actions) and noop (zero relative actions)")
+    p.add_argument("--model", choices=MODEL_NAMES, default="wag",
+                   help="wag | cjepa (latent world models) | oracle (the true simulator, privileged)")
+    p.add_argument("--samples", type=int, default=None,
+                   help=f"planner samples (default {_DEFAULT_BUDGET.num_samples}; oracle {ORACLE_PLANNER.num_samples})")
+    p.add_argument("--elites", type=int, default=None,
+                   help=f"planner elites (default {_DEFAULT_BUDGET.num_elites}; oracle {ORACLE_PLANNER.num_elites})")
+    p.add_argument("--iterations", type=int, default=None,
+                   help=f"planner iterations (default {_DEFAULT_BUDGET.iterations}; oracle {ORACLE_PLANNER.iterations})")
+    p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight)
+    p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight)
+    p.add_argument("--out", type=Path, default=None,
+                   help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
+    p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
+    p.add_argument("--video", type=Path, default=None, help="write mp4s of the first episodes of the first seed here")
+    p.add_argument("--video-episodes", type=int, default=4)
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
+    p.add_argument("--workers", type=int, default=2, help="processes for the oracle's simulator rollouts")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own setting)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run_evaluate)
+
+    e = subparsers.add_parser(
+        "export-episodes", help="extract the evaluation episodes of a dataset into an episodes.npz",
+        description="Write the held-out trajectories (sim states + actions; only the needed 26-row windows of "
+                    "seeds 0..9 when the split is large) that `wag-plan evaluate` samples from.")
+    e.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
+    e.add_argument("--out", type=Path, required=True, help="e.g. checkpoints/pusht/episodes.npz")
+    e.add_argument("--split", default="val")
+    e.set_defaults(func=_run_export)
+
+
+def _budget(args: argparse.Namespace) -> PlannerConfig | None:
+    if args.samples is None and args.elites is None and args.iterations is None:
+        return None
+    base = ORACLE_PLANNER if args.model == "oracle" else _DEFAULT_BUDGET
+    return PlannerConfig(num_samples=args.samples or base.num_samples,
+                         num_elites=args.elites or min(base.num_elites, args.samples or base.num_elites),
+                         iterations=args.iterations or base.iterations, init_std=base.init_std)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from wag_plan.evaluation.runner import EvaluateOptions, evaluate
+
+    opts = EvaluateOptions(
+        seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,
+        model=args.model, planner=args.planner, out=args.out, video=args.video,
+        video_episodes=args.video_episodes,
+        protocol=ProtocolConfig(episodes_per_seed=args.episodes), planner_config=_budget(args),
+        cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight),
+        runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
+        resume=not args.no_resume, progress=not args.no_progress)
+    evaluate(opts)
+    return 0
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from wag_plan.evaluation.episodes import export_bundle
+
+    meta = export_bundle(args.data, args.out, split=args.split)
+    print(f"wrote {args.out}: {meta['mode']} {meta['split']} split of {args.data}")
+    return 0

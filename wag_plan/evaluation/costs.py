@@ -1,0 +1,39 @@
+"""Planning costs: latent distance to the goal (world models) and state distance (the oracle)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from envs.geometry import goal_errors
+from wag_plan.evaluation.config import LatentCostConfig, OracleCostConfig
+from wag_plan.evaluation.protocol import LatentState
+
+
+class LatentCost:
+    """``slot_weight * MSE(slots) + proprio_weight * MSE(proprio)`` of one step against the goal.
+
+    Slots are compared position by position: every encoder of this project keeps a
+    fixed slot order, so no per-candidate matching is needed (C-JEPA's Hungarian step).
+    """
+
+    def __init__(self, config: LatentCostConfig = LatentCostConfig()) -> None:
+        self.config = config
+
+    def __call__(self, predicted: LatentState, goal: LatentState) -> Tensor:
+        """predicted, goal: slots (B, S, D), proprio (B, 4) -> costs (B,)."""
+        slot = (predicted.slots - goal.slots).square().mean(dim=(-2, -1))
+        proprio = (predicted.proprio - goal.proprio).square().mean(dim=-1)
+        return self.config.slot_weight * slot + self.config.proprio_weight * proprio
+
+
+def state_cost(final_states: np.ndarray, goal_states: np.ndarray,
+               config: OracleCostConfig = OracleCostConfig()) -> np.ndarray:
+    """The success metric's errors in units of their thresholds: (..., >=5) x (..., >=5) -> (...)."""
+    pos, ang = goal_errors(final_states, goal_states)
+    return pos / config.pos_scale_px + ang / config.angle_scale_rad
+
+
+def as_tensor(x: np.ndarray, device: torch.device) -> Tensor:
+    return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)

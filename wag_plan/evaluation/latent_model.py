@@ -1,0 +1,148 @@
+"""The adapter from an object encoder + a latent predictor checkpoint to a :class:`LatentWorldModel`.
+
+Checkpoint directory layout read by :func:`load_latent_model`::
+
+    CHECKPOINT/
+      encoder.pt     an ``ObjectEncoder`` checkpoint (``slot_encoder`` or ``state_encoder``)
+      wag.pt         the WaG predictor  (``kind="predictor"``, config.predictor = "wag")
+      cjepa.pt       the C-JEPA predictor (config.predictor = "cjepa"), for ``--model cjepa``
+      episodes.npz   the evaluation episodes (``wag-plan export-episodes``)
+
+The predictor must have been trained on the slots of exactly this encoder
+(its ``encoder_hash``), or planning would compare latents from two spaces.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wag_plan.evaluation.costs import as_tensor
+from wag_plan.evaluation.protocol import LatentState
+
+ENCODER_FILE = "encoder.pt"
+BUNDLE_FILE = "episodes.npz"
+PREDICTOR_FILES = {"wag": "wag.pt", "cjepa": "cjepa.pt"}
+STATE_ENCODER_KIND = "state_encoder"
+
+
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> cuda when available, else cpu; anything else as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"unknown device {name!r}: {err}") from err
+
+
+class EncoderPredictorModel:
+    """:class:`~wag_plan.evaluation.protocol.LatentWorldModel` over an encoder and a predictor.
+
+    encoder:   an ``ObjectEncoder`` (``encode(pixels=(B,H,W,3) uint8, state=(B,7)) -> (B, 4, D)``).
+    predictor: a ``LatentPredictor`` (``rollout(...) -> Rollout(slots, proprio, ...)``), eval mode.
+    stats:     a ``NormStats``-like object (normalize/denormalize actions (…, 2 f) and proprio (…, 4)).
+    """
+
+    def __init__(self, encoder: Any, predictor: Any, stats: Any, device: torch.device,
+                 encode_chunk: int = 512) -> None:
+        cfg = predictor.config
+        self.encoder, self.predictor, self.stats = encoder, predictor, stats
+        self.device = device
+        self.history_len = int(cfg.history_len)
+        self.frameskip = int(cfg.frameskip)
+        self.action_dim = int(cfg.action_dim)
+        self.observes_state = getattr(encoder, "kind", None) == STATE_ENCODER_KIND
+        self.encode_chunk = int(encode_chunk)
+        if int(getattr(encoder, "n_slots", cfg.n_slots)) != cfg.n_slots or \
+                int(getattr(encoder, "slot_dim", cfg.slot_dim)) != cfg.slot_dim:
+            raise ValueError(f"encoder gives {encoder.n_slots} x {encoder.slot_dim} slots, the predictor "
+                             f"expects {cfg.n_slots} x {cfg.slot_dim}")
+
+    # --- observations -> latents -------------------------------------------------------------
+    def encode(self, pixels: np.ndarray, proprio: np.ndarray, state: np.ndarray | None = None) -> LatentState:
+        """pixels (B, T, H, W, 3) uint8, proprio (B, T, 4), state (B, T, 7) | None -> slots (B, T, S, D)."""
+        b, t = pixels.shape[:2]
+        flat_pixels = pixels.reshape(b * t, *pixels.shape[2:])
+        flat_state = None if state is None else state.reshape(b * t, -1)
+        if self.observes_state and flat_state is None:
+            raise ValueError("the state encoder needs observation states")
+        slots = []
+        for r0 in range(0, b * t, self.encode_chunk):
+            r1 = min(r0 + self.encode_chunk, b * t)
+            s = self.encoder.encode(pixels=flat_pixels[r0:r1],
+                                    state=None if flat_state is None else flat_state[r0:r1])
+            slots.append(s.to(self.device, torch.float32))
+        slot_t = torch.cat(slots).reshape(b, t, *slots[0].shape[1:])
+        proprio_z = self.stats.normalize_proprio(as_tensor(proprio, self.device))
+        return LatentState(slot_t, proprio_z)
+
+    # --- actions ----------------------------------------------------------------------------
+    def normalize_actions(self, blocks: np.ndarray) -> Tensor:
+        """(..., f, 2) raw relative actions -> (..., 2 f) z-scored tokens."""
+        flat = np.asarray(blocks, dtype=np.float32).reshape(*blocks.shape[:-2], self.action_dim)
+        return self.stats.normalize_actions(as_tensor(flat, self.device))
+
+    def denormalize_actions(self, tokens: Tensor) -> np.ndarray:
+        """(..., 2 f) z-scored tokens -> (..., f, 2) raw relative actions (float64)."""
+        raw = self.stats.denormalize_actions(tokens.to(torch.float64)).cpu().numpy()
+        return raw.reshape(*raw.shape[:-1], self.frameskip, 2)
+
+    # --- dynamics ---------------------------------------------------------------------------
+    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
+        out = self.predictor.rollout(history.slots, history.proprio, history_actions, candidates)
+        return LatentState(out.slots, out.proprio)
+
+    # --- for videos ---------------------------------------------------------------------------
+    @property
+    def can_decode(self) -> bool:
+        return callable(getattr(self.encoder, "decode", None))
+
+    def decode(self, slots: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, S, D) -> recon (B, 3, H, W) in [-1, 1], masks (B, S, H, W)."""
+        return self.encoder.decode(slots.to(self.device))
+
+    def slot_graph(self, slots: Tensor) -> Tensor:
+        """Neighbour lists (B, S, K) of the latent KNN graph over the slots of one step.
+
+        The predictor's own graph constructor when it has one, else a cosine KNN with K = 2.
+        """
+        constructor = getattr(self.predictor, "graph_constructor", None)
+        if constructor is None or getattr(constructor, "k", None) is None:
+            from wag_plan.model.graph import KnnGraph
+            constructor = KnnGraph(2)
+        return constructor(slots).neighbours
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint incomplete: {path} ({what}) is missing; a checkpoint directory "
+                                f"holds {ENCODER_FILE}, {' / '.join(PREDICTOR_FILES.values())} and {BUNDLE_FILE}")
+    return path
+
+
+def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: torch.device,
+                      encode_chunk: int = 512) -> EncoderPredictorModel:
+    """Encoder + ``model`` predictor from ``checkpoint_dir``, checked to belong together."""
+    from wag_plan.encoders import load_encoder
+    from wag_plan.model import load_predictor
+
+    if model not in PREDICTOR_FILES:
+        raise ValueError(f"unknown model {model!r}; latent models are {sorted(PREDICTOR_FILES)}")
+    root = Path(checkpoint_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"checkpoint directory not found: {root}")
+    encoder = load_encoder(_require(root / ENCODER_FILE, "the object encoder"), device=device)
+    loaded = load_predictor(_require(root / PREDICTOR_FILES[model], f"the {model} predictor"), device=device)
+    kind = loaded.raw.get("config", {}).get("predictor")
+    if kind != model:
+        raise ValueError(f"{root / PREDICTOR_FILES[model]} holds a {kind!r} predictor, expected {model!r}")
+    if loaded.encoder_hash != encoder.encoder_hash():
+        raise ValueError(f"mismatched checkpoint: {PREDICTOR_FILES[model]} was trained on the slots of encoder "
+                         f"{loaded.encoder_hash}, but {ENCODER_FILE} is encoder {encoder.encoder_hash()}")
+    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk)

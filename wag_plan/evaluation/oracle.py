@@ -1,0 +1,102 @@
+"""The oracle baseline: the planner with the TRUE simulator as its model.
+
+The only agent given the simulator (``privileged = True``): it receives the
+current snapshots and goal states, rolls every candidate out on private worlds
+restored from those snapshots, and scores the last step with the success
+metric's errors. It shows what a perfect world model could reach on the
+evaluated goals with the same planner, so a world model's success rate should
+be read against it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wag_plan.evaluation.agents import PlannerFactory, plan_seed
+from wag_plan.evaluation.config import OracleCostConfig, ProtocolConfig
+from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
+from wag_plan.evaluation.simulate import rollout_costs
+
+
+class SimulatorPool:
+    """Scores candidates in the simulator, split over ``workers`` processes by problem."""
+
+    def __init__(self, workers: int = 1) -> None:
+        self.workers = max(1, int(workers))
+        self._pool: ProcessPoolExecutor | None = None
+
+    def costs(self, snapshots: np.ndarray, goals: np.ndarray, actions_rel: np.ndarray,
+              cost: OracleCostConfig) -> np.ndarray:
+        """(P, 10), (P, 7), (P, N, T, 2) -> (P, N)."""
+        args = (cost.pos_scale_px, cost.angle_scale_rad)
+        p = len(snapshots)
+        if self.workers == 1 or p < 2:
+            return rollout_costs(snapshots, goals, actions_rel, *args)
+        if self._pool is None:
+            # fork (as torch's DataLoader workers): the workers run only numpy and pymunk, never
+            # torch, and fork needs no importable __main__ (spawn would re-run a calling script).
+            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method))
+        parts = np.array_split(np.arange(p), min(self.workers, p))
+        futures = [self._pool.submit(rollout_costs, snapshots[ix], goals[ix], actions_rel[ix], *args)
+                   for ix in parts]
+        return np.concatenate([f.result() for f in futures])
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+class OracleAgent:
+    """CEM over the true simulator; candidates live in the same z-scored action space as a
+    world model's (data mean/std per relative action component)."""
+
+    name = "oracle"
+    privileged = True
+    observes_state = False
+
+    def __init__(self, planner_factory: PlannerFactory, protocol: ProtocolConfig, action_mean: np.ndarray,
+                 action_std: np.ndarray, cost: OracleCostConfig = OracleCostConfig(), workers: int = 1) -> None:
+        self.planner_factory, self.protocol, self.cost = planner_factory, protocol, cost
+        f = protocol.frameskip
+        # One action token = f relative actions, step-major: tile the 2-d statistics.
+        self.mean = np.tile(np.asarray(action_mean, dtype=np.float64).reshape(2), f)
+        self.std = np.tile(np.asarray(action_std, dtype=np.float64).reshape(2), f)
+        self.pool = SimulatorPool(workers)
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def _to_rel(self, tokens: np.ndarray) -> np.ndarray:
+        """(..., H, 2 f) z-scored tokens -> (..., H * f, 2) relative actions."""
+        rel = tokens * self.std + self.mean
+        return rel.reshape(*tokens.shape[:-2], -1, 2)
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:  # type: ignore[override]
+        if not isinstance(request, PrivilegedPlanRequest):
+            raise TypeError("the oracle needs a PrivilegedPlanRequest (the loop gives one to privileged agents)")
+        snapshots = np.asarray(request.sim_state, dtype=np.float64)
+        goals = np.asarray(request.true_goal_state, dtype=np.float64)
+
+        def cost_fn(actions: Tensor) -> Tensor:
+            costs = self.pool.costs(snapshots, goals, self._to_rel(actions.detach().cpu().double().numpy()),
+                                    self.cost)
+            return torch.as_tensor(costs, dtype=actions.dtype, device=actions.device)
+
+        p = self.protocol
+        planner = self.planner_factory(plan_seed(self.seed, plan_index))
+        init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)
+        with torch.inference_mode():
+            plan = planner.optimize(cost_fn, init, problem_ids=[int(i) for i in request.problem_ids])
+        return self._to_rel(plan.actions.cpu().numpy())
+
+    def close(self) -> None:
+        self.pool.close()

@@ -1,0 +1,36 @@
+"""Building the optimisers of the ``planners`` package from the evaluation's settings."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from wag_plan.evaluation.config import PlannerConfig
+
+# --planner name -> class name in the planners package.
+_PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting"}
+
+
+def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
+    """A ``planners`` optimiser with ``optimize(cost_fn, init_mean, problem_ids=...)``.
+
+    CEM and iCEM take the whole budget; MPPI has no elites (it weights every
+    sample) and random shooting has neither elites nor iterations beyond one
+    round of ``num_samples * iterations`` samples, so the same compute is spent.
+    """
+    if name not in _PLANNER_CLASSES:
+        raise ValueError(f"unknown planner {name!r}; choose one of {sorted(_PLANNER_CLASSES)} "
+                         "(or 'random' / 'noop', which need no model)")
+    try:
+        import planners
+    except ImportError as err:  # pragma: no cover - the package is part of this repository
+        raise ValueError(f"the planners package is not importable: {err}") from err
+    cls = getattr(planners, _PLANNER_CLASSES[name], None)
+    if cls is None:
+        raise ValueError(f"planners has no {_PLANNER_CLASSES[name]} (yet)")
+    c = config
+    if name in ("cem", "icem"):
+        return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
+                   init_std=c.init_std, seed=seed)
+    if name == "mppi":
+        return cls(num_samples=c.num_samples, iterations=c.iterations, init_std=c.init_std, seed=seed)
+    return cls(num_samples=c.num_samples * c.iterations, init_std=c.init_std, seed=seed)

@@ -1,0 +1,125 @@
+"""Per-episode records, per-seed and overall summaries, and the printed table."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from envs.geometry import goal_errors
+from wag_plan.evaluation.episodes import observation_state
+from wag_plan.evaluation.loop import SeedOutcome
+
+
+def _r(x: float, nd: int = 4) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+def episode_records(outcome: SeedOutcome) -> list[dict[str, Any]]:
+    """One JSON record per episode: where it started, its goal, when it succeeded, its final errors."""
+    records = []
+    for ep, tr in zip(outcome.episodes, outcome.traces):
+        start = observation_state(ep.start_sim)
+        dist, ang = goal_errors(start, ep.goal_state)
+        records.append({
+            "seed": ep.seed, "index": ep.index, "episode": ep.episode, "step": ep.step,
+            "start_row": ep.start_row, "goal_row": ep.goal_row,
+            "start_state": [_r(v) for v in start[:5]], "goal_state": [_r(v) for v in ep.goal_state[:5]],
+            "start_goal_distance_px": _r(float(dist)), "start_goal_angle_rad": _r(float(ang)),
+            "goal_replay_deviation": _r(ep.goal_deviation, 6),
+            "success": tr.success_step is not None, "success_step": tr.success_step,
+            "trivial": tr.success_step == 0, "steps": len(tr.actions),
+            "final_pos_error_px": _r(tr.pos_error), "final_angle_error_rad": _r(tr.angle_error),
+            "min_pos_error_px": _r(tr.min_pos_error),
+        })
+    return records
+
+
+def seed_summary(seed: int, outcome: SeedOutcome) -> dict[str, Any]:
+    """The per-seed result (saved on its own so that an interrupted run resumes per seed)."""
+    records = episode_records(outcome)
+    successes = sum(r["success"] for r in records)
+    return {
+        "seed": int(seed), "episodes": len(records), "successes": int(successes),
+        "success_rate": successes / max(1, len(records)),
+        "trivial": int(sum(r["trivial"] for r in records)),
+        "plan_seconds": float(sum(outcome.plan_seconds)), "plan_calls": len(outcome.plan_seconds),
+        "episode_plans": int(sum(outcome.plans_per_call)), "wall_time_s": float(outcome.wall_seconds),
+        "records": records,
+    }
+
+
+def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wall_time_s: float) -> dict[str, Any]:
+    """The results.json body: header (model, planner, budgets, configs) + aggregates + records."""
+    rates = np.array([s["success_rate"] for s in seeds])
+    records = [r for s in seeds for r in s["records"]]
+    plan_s = sum(s["plan_seconds"] for s in seeds)
+    n_plans = sum(s["episode_plans"] for s in seeds)
+    n_calls = sum(s["plan_calls"] for s in seeds)
+    deviation = [r["goal_replay_deviation"] for r in records]
+
+    def mean_of(key: str) -> float | None:
+        vals = [r[key] for r in records if r[key] is not None]
+        return _r(float(np.mean(vals))) if vals else None
+
+    return {
+        **header,
+        "mean_success_rate": float(rates.mean()) if len(rates) else None,
+        # Population std over seeds (ddof = 0), as the published tables report it.
+        "std_success_rate": float(rates.std()) if len(rates) else None,
+        "episodes": len(records),
+        "successes": int(sum(s["successes"] for s in seeds)),
+        "trivial_episodes": int(sum(s["trivial"] for s in seeds)),
+        "mean_final_pos_error_px": mean_of("final_pos_error_px"),
+        "mean_final_angle_error_rad": mean_of("final_angle_error_rad"),
+        "goal_distance_px": _r(float(np.median([r["start_goal_distance_px"] for r in records]))) if records else None,
+        "goal_replay_max_deviation": _r(max(deviation), 6) if deviation else None,
+        "seconds_per_plan": plan_s / n_plans if n_plans else 0.0,
+        "seconds_per_batched_plan": plan_s / n_calls if n_calls else 0.0,
+        "plan_calls": n_calls, "episode_plans": n_plans,
+        "wall_time_s": float(wall_time_s),
+        "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
+        "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
+                                     "plan_seconds", "episode_plans", "wall_time_s")} for s in seeds],
+        "records": records,
+    }
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The human-readable report printed after the run."""
+    lines = [f"{'seed':>6} {'episodes':>9} {'successes':>10} {'success rate':>13} {'s/plan':>8}"]
+    for s in summary["seeds"]:
+        per_plan = s["plan_seconds"] / s["episode_plans"] if s["episode_plans"] else 0.0
+        lines.append(f"{s['seed']:>6} {s['episodes']:>9} {s['successes']:>10} {100 * s['success_rate']:>12.1f}% "
+                     f"{per_plan:>8.3f}")
+    n_seeds = len(summary["seeds"])
+    lines += [
+        f"mean over {n_seeds} seed(s): {100 * summary['mean_success_rate']:.1f}% "
+        f"+- {100 * summary['std_success_rate']:.1f}% (std over seeds)",
+        f"mean final errors: position {_fmt(summary['mean_final_pos_error_px'], 1)} px (agent + block), "
+        f"angle {_fmt(summary['mean_final_angle_error_rad'], 3)} rad",
+        f"median start-to-goal distance: {_fmt(summary['goal_distance_px'], 1)} px (agent + block joint); "
+        f"{summary['trivial_episodes']} episode(s) started at the goal",
+        f"goal replay from the start snapshot: max deviation from the recorded goal "
+        f"{_fmt(summary['goal_replay_max_deviation'], 4)} (px / rad)",
+        f"seconds per plan: {summary['seconds_per_plan']:.3f} per episode "
+        f"({summary['seconds_per_batched_plan']:.2f} s per batched plan call)",
+        f"total wall time: {summary['wall_time_s']:.1f} s",
+        one_line(summary),
+    ]
+    return "\n".join(lines)
+
+
+def _fmt(x: float | None, nd: int) -> str:
+    return "n/a" if x is None else f"{x:.{nd}f}"
+
+
+def one_line(summary: dict[str, Any]) -> str:
+    seeds = " ".join(str(s["seed"]) for s in summary["seeds"])
+    return (f"summary: model={summary['model']} planner={summary['planner']} "
+            f"({summary['planner_budget']}): {100 * summary['mean_success_rate']:.1f}% "
+            f"+- {100 * summary['std_success_rate']:.1f}% success over seeds {seeds} "
+            f"({summary['episodes']} episodes, median goal distance {_fmt(summary['goal_distance_px'], 1)} px, "
+            f"{summary['seconds_per_plan']:.3f} s/plan, {summary['wall_time_s']:.0f} s)")

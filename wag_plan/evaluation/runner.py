@@ -1,0 +1,201 @@
+"""``evaluate(options)``: everything ``wag-plan evaluate`` does, callable from Python."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
+from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES,
+                                        LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
+                                        RuntimeConfig)
+from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
+from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, load_latent_model,
+                                              resolve_device)
+from wag_plan.evaluation.loop import run_seed
+from wag_plan.evaluation.oracle import OracleAgent
+from wag_plan.evaluation.planning import make_planner
+from wag_plan.evaluation.report import format_table, overall_summary, seed_summary
+from wag_plan.evaluation.store import ResultStore, file_digest
+
+HISTORY_PADDING = ("episode start: missing history frames repeat the start frame, missing actions are the "
+                   "zero relative action (the agent stood still), z-scored by the model")
+GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the recorded relative actions "
+               "replayed in a relative-mode env; goal image rendered from it at the dataset's render settings")
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """What to evaluate and where to write it. ``planner_config`` None = the model's default
+    budget (300/30/30, or :data:`ORACLE_PLANNER` for the oracle)."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    checkpoint: Path = Path("checkpoints/pusht")
+    episodes_file: Path | None = None
+    model: str = "wag"
+    planner: str = "cem"
+    out: Path | None = None
+    video: Path | None = None
+    video_episodes: int = 4
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    planner_config: PlannerConfig | None = None
+    cost: LatentCostConfig = field(default_factory=LatentCostConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    resume: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNER_NAMES:
+            raise ValueError(f"unknown planner {self.planner!r}; choose one of {', '.join(PLANNER_NAMES)}")
+        if self.model not in MODEL_NAMES:
+            raise ValueError(f"unknown model {self.model!r}; choose one of {', '.join(MODEL_NAMES)}")
+        if not self.seeds:
+            raise ValueError("give at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds repeat: {self.seeds}")
+
+    @property
+    def model_free(self) -> bool:
+        return self.planner in MODEL_FREE_PLANNERS
+
+    def default_out(self) -> Path:
+        name = self.planner if self.model_free else f"{self.model}-{self.planner}"
+        return Path("results") / f"evaluate-{name}"
+
+
+def _bundle_path(opts: EvaluateOptions) -> Path:
+    return Path(opts.episodes_file) if opts.episodes_file is not None else Path(opts.checkpoint) / BUNDLE_FILE
+
+
+def _action_stats(bundle: EpisodeBundle) -> tuple[np.ndarray, np.ndarray]:
+    mean, std = bundle.meta.get("action_rel_mean"), bundle.meta.get("action_rel_std")
+    if mean is None or std is None:
+        raise ValueError("the episode bundle has no action statistics (its dataset's meta.json lacked stats)")
+    return np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+
+
+def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict[str, Any], dict[str, str]]:
+    """The agent, the header describing it, and the content digests of the files it uses."""
+    protocol = opts.protocol
+    digests: dict[str, str] = {}
+    header: dict[str, Any] = {"planner": opts.planner}
+    if opts.planner == "noop":
+        header.update(model="none", planner_budget="none", observation="none")
+        return NoopAgent(protocol), header, digests
+    if opts.planner == "random":
+        mean, std = _action_stats(bundle)
+        header.update(model="none", planner_budget="none", observation="none",
+                      random_actions={"mean": mean.tolist(), "std": std.tolist()})
+        return RandomAgent(protocol, mean, std), header, digests
+    budget = opts.planner_config or (ORACLE_PLANNER if opts.model == "oracle" else PlannerConfig())
+    header.update(planner_budget=budget.label(), planner_config=dataclasses.asdict(budget))
+
+    def factory(seed: int) -> Any:
+        return make_planner(opts.planner, budget, seed)
+
+    make_planner(opts.planner, budget, 0)  # fail now, not after the first seed, on a bad name
+    if opts.model == "oracle":
+        mean, std = _action_stats(bundle)
+        header.update(model="oracle", observation="simulator (privileged baseline)",
+                      oracle_cost=dataclasses.asdict(OracleCostConfig()),
+                      oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
+                                   "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the last step"
+                                   + ("; reduced sample budget (the simulator is slow)" if budget != PlannerConfig()
+                                      else "")))
+        agent = OracleAgent(factory, protocol, mean, std, workers=opts.runtime.workers)
+        return agent, header, digests
+    device = resolve_device(opts.runtime.device)
+    model = load_latent_model(opts.checkpoint, opts.model, device, opts.runtime.encode_chunk)
+    encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
+    if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
+        raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
+                         f"bundle renders {bundle.render_size} px")
+    root = Path(opts.checkpoint)
+    digests = {ENCODER_FILE: file_digest(root / ENCODER_FILE),
+               PREDICTOR_FILES[opts.model]: file_digest(root / PREDICTOR_FILES[opts.model])}
+    header.update(model=opts.model, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
+                  cost=dataclasses.asdict(opts.cost), device=str(device),
+                  encoder_kind=getattr(model.encoder, "kind", None))
+    agent = LatentPlanningAgent(model, factory, LatentCost(opts.cost), protocol, opts.runtime, name=opts.model)
+    return agent, header, digests
+
+
+def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
+    """Run (or resume) the evaluation; print the table; write ``OUT/results.json``. Returns the summary."""
+    t0 = time.perf_counter()
+    protocol = opts.protocol
+    bundle_path = _bundle_path(opts)
+    bundle = load_bundle(bundle_path)
+    n_rows = len(valid_start_rows(bundle.episode_ends, protocol.goal_offset))
+    if protocol.episodes_per_seed > n_rows:
+        raise ValueError(f"--episodes {protocol.episodes_per_seed} is more than the {n_rows} start rows "
+                         f"(with a goal {protocol.goal_offset} steps ahead) of {bundle_path}")
+    old_threads = torch.get_num_threads()
+    if opts.runtime.threads:
+        torch.set_num_threads(int(opts.runtime.threads))
+    try:
+        with torch.inference_mode():
+            return _evaluate(opts, bundle, bundle_path, t0, log)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, t0: float,
+              log: Any) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    protocol = opts.protocol
+    agent, header, digests = build_agent(opts, bundle)
+    header = {"kind": "wag_plan_evaluation", **header, "checkpoint": str(opts.checkpoint),
+              "episodes_file": str(bundle_path), "protocol": dataclasses.asdict(protocol),
+              "history_padding": HISTORY_PADDING, "goal_replay": GOAL_REPLAY,
+              "success": "pos_error (agent + block xy, L2) < 20 px and angle_error < pi/9 at ANY step 0..budget"}
+    fingerprint = {k: v for k, v in header.items() if k not in ("device", "checkpoint", "episodes_file")}
+    fingerprint["files"] = {**digests, BUNDLE_FILE: file_digest(bundle_path)}
+    out = Path(opts.out) if opts.out is not None else opts.default_out()
+    store = ResultStore(out, fingerprint, resume=opts.resume)
+    results, videos_done = [], opts.video is None
+    try:
+        for seed in opts.seeds:
+            saved = store.load_seed(seed)
+            if saved is not None:
+                log(f"seed {seed}: resumed from {store.seed_path(seed)}")
+                results.append(saved)
+                continue
+            episodes = build_episodes(bundle, seed, protocol.episodes_per_seed, protocol.goal_offset)
+            with tqdm(total=protocol.budget_steps, desc=f"seed {seed}", unit="step", disable=not opts.progress,
+                      leave=True) as bar:
+                def on_step(done: int, successes: int) -> None:
+                    bar.n = done
+                    bar.set_postfix(success=f"{successes}/{len(episodes)}", refresh=False)
+                    bar.refresh()
+
+                outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step)
+            result = seed_summary(seed, outcome)
+            store.save_seed(seed, result)
+            results.append(result)
+            if not videos_done:
+                from wag_plan.evaluation.video import write_videos
+
+                paths = write_videos(Path(opts.video), outcome, agent, protocol, opts.video_episodes,
+                                     bundle.render_size, bundle.with_target)
+                log(f"videos: {len(paths)} written to {opts.video}")
+                videos_done = True
+    finally:
+        close = getattr(agent, "close", None)
+        if close is not None:
+            close()
+    if not videos_done:
+        log("videos: every seed was resumed, so no episode was run to film; pass --no-resume to film one")
+    summary = overall_summary(results, header, time.perf_counter() - t0)
+    path = store.save_results(summary)
+    log(format_table(summary))
+    log(f"results: {path}")
+    return summary

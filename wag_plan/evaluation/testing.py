@@ -1,0 +1,102 @@
+"""Test doubles and tiny fixtures for the evaluation (used by tests and smoke runs, never by results).
+
+* :class:`KinematicStubModel` - a hand-written LatentWorldModel TEST DOUBLE: slots hold the
+  normalised agent and block positions read from the observation state, and its "rollout"
+  moves the agent by the commanded relative actions (the block never moves). It lets tests
+  check the latent planner's plumbing (z-scoring, chunking, cost direction) without a
+  trained network.
+* :func:`write_tiny_checkpoint` - a loadable checkpoint directory: the state encoder, an
+  UNTRAINED tiny predictor (WaG or C-JEPA) and the episode bundle of a dataset.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wag_plan.evaluation.costs import as_tensor
+from wag_plan.evaluation.episodes import export_bundle
+from wag_plan.evaluation.latent_model import BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES
+from wag_plan.evaluation.protocol import LatentState
+
+_SCALE = 100.0  # px per latent unit
+
+
+class KinematicStubModel:
+    """TEST DOUBLE of :class:`~wag_plan.evaluation.protocol.LatentWorldModel` (see module doc).
+
+    slots (B, T, 4, 4): slot 2 = block (x, y) / 100, slot 3 = agent (x, y) / 100, others 0.
+    proprio is z-scored with mean 256 / std 100 on positions and std 100 on velocities.
+    Actions are z-scored with ``action_mean`` / ``action_std`` per component.
+    """
+
+    history_len = 3
+    frameskip = 5
+    action_dim = 10
+    observes_state = True
+
+    def __init__(self, action_mean: float = 0.0, action_std: float = 0.2) -> None:
+        self.device = torch.device("cpu")
+        self.mean, self.std = float(action_mean), float(action_std)
+        self.rollout_calls: list[int] = []
+
+    def encode(self, pixels: np.ndarray, proprio: np.ndarray, state: np.ndarray | None = None) -> LatentState:
+        if state is None:
+            raise ValueError("the stub reads observation states")
+        s = as_tensor(state, self.device)
+        slots = torch.zeros(*s.shape[:-1], 4, 4)
+        slots[..., 2, :2] = s[..., 2:4] / _SCALE
+        slots[..., 3, :2] = s[..., 0:2] / _SCALE
+        p = as_tensor(proprio, self.device)
+        return LatentState(slots, (p - torch.tensor([256.0, 256.0, 0.0, 0.0])) / _SCALE)
+
+    def normalize_actions(self, blocks: np.ndarray) -> Tensor:
+        flat = np.asarray(blocks, dtype=np.float32).reshape(*blocks.shape[:-2], self.action_dim)
+        return (as_tensor(flat, self.device) - self.mean) / self.std
+
+    def denormalize_actions(self, tokens: Tensor) -> np.ndarray:
+        raw = (tokens.double() * self.std + self.mean).cpu().numpy()
+        return raw.reshape(*raw.shape[:-1], self.frameskip, 2)
+
+    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
+        self.rollout_calls.append(int(candidates.shape[0]))
+        b, h, _ = candidates.shape
+        rel = (candidates * self.std + self.mean).reshape(b, h, self.frameskip, 2)
+        # Relative actions of 1.0 move the target 100 px, i.e. one latent unit.
+        moves = rel.sum(dim=2).cumsum(dim=1)  # (B, H, 2) latent units
+        last = history.slots[:, -1]
+        slots = last[:, None].repeat(1, h, 1, 1)
+        slots[:, :, 3, :2] = last[:, None, 3, :2] + moves
+        proprio = history.proprio[:, -1:].repeat(1, h, 1).clone()
+        proprio[..., :2] = proprio[..., :2] + moves
+        return LatentState(slots, proprio)
+
+
+def write_tiny_checkpoint(out_dir: str | Path, dataset_dir: str | Path, models: tuple[str, ...] = ("wag",),
+                          seed: int = 0) -> Path:
+    """encoder.pt (the state encoder), <model>.pt (untrained tiny predictors), episodes.npz."""
+    import json
+
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.encoders import StateEncoder
+    from wag_plan.model import CJepaConfig, NormStats, WagConfig, build_predictor, checkpoint_dict
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    encoder = StateEncoder()
+    save_torch_atomic(out / ENCODER_FILE, encoder.checkpoint())
+    meta = json.loads((Path(dataset_dir) / "meta.json").read_text())
+    stats = NormStats.from_dataset_meta(meta, frameskip=5)
+    configs = {"wag": WagConfig(mlp_width=32, proprio_head_width=16),
+               "cjepa": CJepaConfig(depth=1, n_heads=4, mlp_width=32, dropout=0.0)}
+    for name in models:
+        torch.manual_seed(seed)
+        predictor = build_predictor(configs[name])
+        save_torch_atomic(out / PREDICTOR_FILES[name],
+                          checkpoint_dict(predictor, stats, encoder.encoder_hash(), epoch=0, val_loss=math.nan))
+    export_bundle(dataset_dir, out / BUNDLE_FILE)
+    return out

@@ -1,0 +1,195 @@
+"""The one rollout API both predictors share, and the batch types they train on.
+
+``predictor.rollout(history_slots, history_proprio, history_actions, candidate_actions)``
+predicts the H frames after the last history frame:
+
+* history_slots:     (B or 1, T_h, n_slots, dim)  encoder slots of the history frames
+* history_proprio:   (B or 1, T_h, 4)             z-scored proprio of those frames
+* history_actions:   (B or 1, T_h - 1, 10)        z-scored action blocks taken from history frames 0 .. T_h - 2
+* candidate_actions: (B, H, 10)                   z-scored blocks; block 0 is taken from the last
+                                                  history frame, block k from predicted frame k - 1
+
+A history with batch 1 is shared by all B candidates (what a planner has) and
+is encoded once. Predictors cover ``max_chunk`` frames in one pass; past it the
+rollout slides the history window onto the latest T_h frames (predicted ones
+included) and goes on. Differentiable unless run under ``torch.no_grad``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from wag_plan.model.config import PredictorConfig
+from wag_plan.model.masking import SINGLE_PROCESS, BatchShard
+from wag_plan.model.tokens import FrameTokenizer
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Predicted future frames.
+
+    slots:   (batch, horizon, n_slots, dim) predicted slot latents (slot space)
+    proprio: (batch, horizon, 4) predicted proprio, z-scored
+    tokens:  (batch, horizon, n_tokens, dim) the full token tensor of the predicted
+             frames; frame k's action token embeds candidate block k + 1, the last
+             frame's embeds the zero (dataset-mean) block, as no block follows it.
+    """
+
+    slots: Tensor
+    proprio: Tensor
+    tokens: Tensor
+
+
+@dataclass(frozen=True)
+class WindowBatch:
+    """Training windows of T = T_h + T_p frames.
+
+    slots:   (batch, T, n_slots, dim)
+    proprio: (batch, T, 4) z-scored
+    actions: (batch, T - 1, 10) z-scored; block t is taken from frame t
+    """
+
+    slots: Tensor
+    proprio: Tensor
+    actions: Tensor
+
+    def to(self, device: torch.device | str) -> WindowBatch:
+        return WindowBatch(self.slots.to(device), self.proprio.to(device), self.actions.to(device))
+
+
+@dataclass(frozen=True)
+class LossParts:
+    """Scalar losses: total = lambda_mask * mask + lambda_futu * futu."""
+
+    total: Tensor
+    mask: Tensor
+    futu: Tensor
+
+
+Dim = tuple[str, "int | None"]
+
+
+def check_shape(name: str, tensor: Tensor, expected: Sequence[Dim]) -> None:
+    """Raise a ValueError naming the expected and the given shape (None = any size)."""
+    shape = tuple(tensor.shape)
+    wanted = "(" + ", ".join(label if size is None else f"{label}={size}" for label, size in expected) + ")"
+    if len(shape) != len(expected):
+        raise ValueError(f"{name}: expected {len(expected)} dims {wanted}, got shape {shape}")
+    wrong = [f"{label} should be {size}, is {got}" for (label, size), got in zip(expected, shape)
+             if size is not None and got != size]
+    if wrong:
+        raise ValueError(f"{name}: expected shape {wanted}, got {shape} ({'; '.join(wrong)})")
+
+
+def _check_batch(name: str, tensor: Tensor, batch: int) -> None:
+    if tensor.shape[0] not in (1, batch):
+        raise ValueError(f"{name}: batch must be 1 (a shared history) or {batch} (one per candidate), "
+                         f"got shape {tuple(tensor.shape)}")
+
+
+def check_rollout_inputs(config: PredictorConfig, history_slots: Tensor, history_proprio: Tensor,
+                         history_actions: Tensor, candidate_actions: Tensor) -> int:
+    """Validate the rollout inputs against the config; returns the candidate batch B."""
+    c = config
+    check_shape("candidate_actions", candidate_actions, [("batch", None), ("horizon", None), ("action", c.action_dim)])
+    batch, horizon = candidate_actions.shape[:2]
+    if horizon < 1:
+        raise ValueError(f"candidate_actions: need a horizon >= 1, got shape {tuple(candidate_actions.shape)}")
+    check_shape("history_slots", history_slots,
+                [("batch", None), ("history", c.history_len), ("slots", c.n_slots), ("dim", c.slot_dim)])
+    check_shape("history_proprio", history_proprio, [("batch", None), ("history", c.history_len),
+                                                     ("proprio", c.proprio_dim)])
+    check_shape("history_actions", history_actions, [("batch", None), ("history - 1", c.history_len - 1),
+                                                      ("action", c.action_dim)])
+    for name, tensor in (("history_slots", history_slots), ("history_proprio", history_proprio),
+                         ("history_actions", history_actions)):
+        _check_batch(name, tensor, batch)
+    return batch
+
+
+def check_window(config: PredictorConfig, window: WindowBatch) -> None:
+    """Validate a training window batch against the config."""
+    c = config
+    frames = c.history_len + c.pred_len
+    check_shape("window.slots", window.slots, [("batch", None), ("frames", frames), ("slots", c.n_slots),
+                                               ("dim", c.slot_dim)])
+    batch = window.slots.shape[0]
+    check_shape("window.proprio", window.proprio, [("batch", batch), ("frames", frames), ("proprio", c.proprio_dim)])
+    check_shape("window.actions", window.actions, [("batch", batch), ("frames - 1", frames - 1),
+                                                   ("action", c.action_dim)])
+
+
+def future_loss(pred_slots: Tensor, pred_proprio: Tensor, slots: Tensor, proprio: Tensor,
+                proprio_weight: float) -> Tensor:
+    """L_futu: MSE over the future slots plus ``proprio_weight`` x MSE over the future proprio.
+    Both are means over their elements, so each step counts equally (the paper's 1/|T_pred| sum).
+    The action token is never a target."""
+    return torch.mean((pred_slots - slots) ** 2) + proprio_weight * torch.mean((pred_proprio - proprio) ** 2)
+
+
+def masked_state_loss(pred_slots: Tensor, slots: Tensor, slot_mask: Tensor) -> Tensor:
+    """L_mask: MSE over the masked slots of history frames 1 .. T_h - 1; 0 when nothing is masked.
+
+    pred_slots, slots: (batch, time, n_slots, dim); slot_mask: (batch, n_slots) bool.
+    """
+    weight = slot_mask[:, None, :, None].to(pred_slots.dtype)
+    n_values = weight.sum() * pred_slots.shape[1] * pred_slots.shape[-1]
+    return (((pred_slots - slots) ** 2) * weight).sum() / n_values.clamp(min=1.0)
+
+
+class LatentPredictor(nn.Module):
+    """Base of the WaG and C-JEPA predictors: the shared rollout around ``predict_chunk``.
+
+    ``forward(window, shard)`` returns the training ``LossParts`` (so that
+    DistributedDataParallel wraps the training step); planning calls ``rollout``.
+    """
+
+    config: PredictorConfig
+    tokenizer: FrameTokenizer
+
+    @property
+    def max_chunk(self) -> int | None:
+        """Frames one ``predict_chunk`` call may cover (None: any number)."""
+        return self.config.pred_len
+
+    def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
+                      next_actions: Tensor) -> tuple[Tensor, Tensor]:
+        """Same inputs as ``rollout`` (next_actions: (B, steps, 10), steps <= max_chunk).
+        Returns predicted slots (B, steps, n_slots, dim) and z-scored proprio (B, steps, 4)."""
+        raise NotImplementedError
+
+    def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
+        raise NotImplementedError
+
+    def rollout(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
+                candidate_actions: Tensor) -> Rollout:
+        """Predict the H = candidate_actions.shape[1] frames after the last history frame (see module doc)."""
+        batch = check_rollout_inputs(self.config, history_slots, history_proprio, history_actions, candidate_actions)
+        horizon = candidate_actions.shape[1]
+        chunk = self.max_chunk or horizon
+        history_len = self.config.history_len
+        slots, proprio, actions = history_slots, history_proprio, history_actions
+        predicted_slots: list[Tensor] = []
+        predicted_proprio: list[Tensor] = []
+        done = 0
+        while done < horizon:
+            steps = min(chunk, horizon - done)
+            next_actions = candidate_actions[:, done: done + steps]
+            chunk_slots, chunk_proprio = self.predict_chunk(slots, proprio, actions, next_actions)
+            predicted_slots.append(chunk_slots)
+            predicted_proprio.append(chunk_proprio)
+            done += steps
+            if done < horizon:
+                # Slide: the latest T_h frames (predicted ones included) become the history; their
+                # action blocks are the ones taken from each of them but the last.
+                slots = torch.cat([slots.expand(batch, -1, -1, -1), chunk_slots], dim=1)[:, -history_len:]
+                proprio = torch.cat([proprio.expand(batch, -1, -1), chunk_proprio], dim=1)[:, -history_len:]
+                actions = torch.cat([actions.expand(batch, -1, -1), next_actions], dim=1)[:, -(history_len - 1):]
+        out_slots = torch.cat(predicted_slots, dim=1)
+        out_proprio = torch.cat(predicted_proprio, dim=1)
+        following = torch.cat([candidate_actions[:, 1:], torch.zeros_like(candidate_actions[:, :1])], dim=1)
+        return Rollout(out_slots, out_proprio, self.tokenizer(out_slots, out_proprio, following))

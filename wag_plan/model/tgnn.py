@@ -1,0 +1,118 @@
+"""Object-centric memory transition, part (a): temporal GNN + per-node GRU memory (f_enc, Eq. 4).
+
+Nodes of a step are its 6 tokens. The slots and the proprio token are
+*memory nodes*: each keeps a memory h^i, initialised from the first history
+frame (H_t0 = S_t0) and updated every later step. The action token is an
+*input-only* node: it sends messages to its graph neighbours but keeps no
+memory, because it is given (observed or a planner's candidate), never
+predicted. Memory nodes come first, so receivers are nodes ``0 .. n_memory - 1``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from wag_plan.model.graph import Graph
+
+
+class TemporalGnn(nn.Module):
+    """One round of learned message passing on a step's graph (TGNN_theta_g), GraphSAGE-style.
+
+    a_i = (1/|N(i)|) sum_{j in N(i)} w_ij LN(x_j)   (cosine-weighted neighbour mean)
+    out_i = GELU(W_self LN(x_i) + W_nbr a_i + b)     (dim -> width, fed to the memory GRU)
+    The GRU's input gates are the second layer of this MLP, so the TGNN ends
+    in its hidden width rather than projecting back to dim first (one matmul
+    fewer per node and step, which the planning latency budget needs).
+    """
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__()
+        self.out_dim = width
+        self.norm = nn.LayerNorm(dim)
+        self.self_weight = nn.Linear(dim, width)
+        self.neighbour_weight = nn.Linear(dim, width, bias=False)
+
+    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
+        normed = self.norm(nodes)
+        adjacency = graph.adjacency()[..., :n_receivers, :]  # (batch, n_receivers, n_nodes)
+        gathered = adjacency @ normed / graph.n_neighbours
+        return F.gelu(self.self_weight(normed[..., :n_receivers, :]) + self.neighbour_weight(gathered))
+
+
+class NeighbourMean(nn.Module):
+    """Ablation "w/o TGNN": no learned message passing, only the parameter-free
+    cosine-weighted neighbour mean added to a node's own features, so the
+    graph still carries the action to the objects. (batch, n_nodes, dim) -> (batch, n_receivers, dim)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.out_dim = dim
+
+    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        adjacency = graph.adjacency()[..., :n_receivers, :]
+        return nodes[..., :n_receivers, :] + adjacency @ nodes / graph.n_neighbours
+
+
+def build_message_passing(tgnn: bool, dim: int, width: int) -> TemporalGnn | NeighbourMean:
+    """The TGNN, or its ablation."""
+    return TemporalGnn(dim, width) if tgnn else NeighbourMean(dim)
+
+
+class NodeGru(nn.Module):
+    """A GRU cell applied to every memory node independently, with shared weights.
+
+    r = sigmoid(W_r x + U_r h), z = sigmoid(W_z x + U_z h), n = tanh(W_n x + r * (U_n h)),
+    h' = (1 - z) * n + z * h (the standard GRU; initialised like ``nn.GRUCell``).
+    inputs: (batch, n_memory, input_dim); memory: (batch or 1, n_memory, dim) -> (batch, n_memory, dim).
+    Written out rather than ``nn.GRUCell`` so that a memory of batch 1 (the
+    history all of a planner's candidates share) has its half of the gates
+    computed once and broadcast, instead of being copied per candidate.
+    """
+
+    def __init__(self, input_dim: int, dim: int) -> None:
+        super().__init__()
+        self.input_gates = nn.Linear(input_dim, 3 * dim)
+        self.hidden_gates = nn.Linear(dim, 3 * dim)
+        bound = dim ** -0.5
+        for parameter in self.parameters():
+            nn.init.uniform_(parameter, -bound, bound)
+
+    def forward(self, inputs: Tensor, memory: Tensor) -> Tensor:
+        in_r, in_z, in_n = self.input_gates(inputs).chunk(3, dim=-1)
+        h_r, h_z, h_n = self.hidden_gates(memory).chunk(3, dim=-1)
+        reset = torch.sigmoid(in_r + h_r)
+        update = torch.sigmoid(in_z + h_z)
+        candidate = torch.tanh(in_n + reset * h_n)
+        return candidate + update * (memory - candidate)
+
+
+class TransitionEncoder(nn.Module):
+    """f_enc: H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) over the observed history (Eq. 4)."""
+
+    def __init__(self, message_passing: TemporalGnn | NeighbourMean, dim: int, n_memory: int) -> None:
+        super().__init__()
+        self.message_passing = message_passing
+        self.memory_gru = NodeGru(message_passing.out_dim, dim)
+        self.n_memory = n_memory
+
+    def initial_memory(self, first_frame: Tensor) -> Tensor:
+        """H_t0 = S_t0: the first history frame's memory nodes. (batch, n_tokens, dim) -> (batch, n_memory, dim)."""
+        return first_frame[:, : self.n_memory]
+
+    def step(self, memory: Tensor, frame: Tensor, graph: Graph) -> Tensor:
+        """memory: (batch, n_memory, dim); frame: (batch, n_tokens, dim), masked slots already
+        replaced; graph: the frame's graph. Returns the next memory (batch, n_memory, dim)."""
+        return self.memory_gru(self.message_passing(frame, graph, self.n_memory), memory)
+
+    def forward(self, frames: Sequence[Tensor], graphs: Sequence[Graph]) -> list[Tensor]:
+        """frames: T_h tensors (batch_t, n_tokens, dim), graphs: their graphs.
+        Returns the memories H_t0 .. H_t, each (batch, n_memory, dim)."""
+        memories = [self.initial_memory(frames[0])]
+        for frame, graph in zip(frames[1:], graphs[1:]):
+            memories.append(self.step(memories[-1], frame, graph))
+        return memories

@@ -1,0 +1,102 @@
+"""The World-as-Graph predictor: every paper component, assembled (Algorithm 1).
+
+Training step on a window of T_h history + T_p future frames:
+  1. tokens of the history frames, (batch, T_h, 6, dim);
+  2. G_t = Gamma_K(S_t) for every history frame, on the unmasked tokens (Alg. 1, line 3);
+  3. the masker picks M slots from the graphs; they become the mask token in
+     history frames 1 .. T_h - 1 (frame 0 stays visible);
+  4. H_t0 = S_t0, then H_t = MemGRU(TGNN(G_t^dagger), H_{t-1});
+  5. g_mask reads the masked slots back from H_t  -> L_mask;
+  6. the memory predictor rolls H forward T_p steps on graphs rebuilt from the
+     memories, with the given action tokens; g_proj / the proprio head read
+     out the future slots and proprio                 -> L_futu.
+At inference nothing is masked and step 5 is skipped.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from wag_plan.model.config import WagConfig
+from wag_plan.model.graph import build_graph_constructor
+from wag_plan.model.heads import MaskedStateHead, ProjectionHead, ProprioHead
+from wag_plan.model.masking import SINGLE_PROCESS, BatchShard, MaskToken, build_masker
+from wag_plan.model.memory_predictor import DirectFuturePredictor, MemoryPredictor
+from wag_plan.model.rollout import (LatentPredictor, LossParts, WindowBatch, check_window, future_loss,
+                                    masked_state_loss)
+from wag_plan.model.tgnn import TransitionEncoder, build_message_passing
+from wag_plan.model.tokens import FrameTokenizer
+
+
+class WagPredictor(LatentPredictor):
+    """World-as-Graph latent predictor over [slot_0 .. slot_3, proprio, action] tokens."""
+
+    def __init__(self, config: WagConfig) -> None:
+        super().__init__()
+        c = self.config = config
+        dim = c.slot_dim
+        self.n_memory = c.n_slots + 1  # slots + proprio; the action token keeps no memory
+        self.tokenizer = FrameTokenizer(c.n_slots, dim, c.proprio_dim, c.action_dim)
+        self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours)
+        self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope, c.k_neighbours)
+        self.mask_token = MaskToken(dim)
+        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width)
+        self.encoder = TransitionEncoder(message_passing, dim, self.n_memory)
+        if c.memory_predictor:
+            self.future_predictor: MemoryPredictor | DirectFuturePredictor = MemoryPredictor(
+                self.graph_constructor, message_passing, dim)
+        else:
+            self.future_predictor = DirectFuturePredictor(dim, c.pred_len)
+        self.masked_state_head = MaskedStateHead(dim, c.mlp_width)
+        self.projection_head = ProjectionHead(dim, c.mlp_width)
+        self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim)
+
+    @property
+    def max_chunk(self) -> int | None:
+        # The paper recurses Eq. 6 up to any horizon; the direct read-out ablation only knows T_p steps.
+        if self.config.memory_predictor and self.config.beyond_horizon == "memory":
+            return None
+        return self.config.pred_len
+
+    def read_out(self, memories: Tensor) -> tuple[Tensor, Tensor]:
+        """memories: (batch, steps, n_memory, dim) -> slots (batch, steps, n_slots, dim), proprio (batch, steps, 4)."""
+        n_slots = self.config.n_slots
+        return self.projection_head(memories[..., :n_slots, :]), self.proprio_head(memories[..., n_slots, :])
+
+    def _future(self, last_memory: Tensor, next_actions: Tensor) -> tuple[Tensor, Tensor]:
+        """next_actions: (batch, steps, 10), block k leads to future frame k."""
+        memories = self.future_predictor(last_memory, self.tokenizer.action_encoder(next_actions))
+        return self.read_out(memories)
+
+    def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
+                      next_actions: Tensor) -> tuple[Tensor, Tensor]:
+        history_len = self.config.history_len
+        frames = []
+        for t in range(history_len):
+            # Frames before the last keep the history's batch (1 when shared); the last
+            # frame's action token is candidate block 0, so it has the candidates' batch.
+            action = history_actions[:, t] if t < history_len - 1 else next_actions[:, 0]
+            frames.append(self.tokenizer(history_slots[:, t], history_proprio[:, t], action))
+        memories = self.encoder(frames, [self.graph_constructor(frame) for frame in frames])
+        return self._future(memories[-1], next_actions)
+
+    def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
+        """Training losses of a window batch (Algorithm 1, one iteration)."""
+        c = self.config
+        check_window(c, window)
+        history_len = c.history_len
+        tokens = self.tokenizer(window.slots[:, :history_len], window.proprio[:, :history_len],
+                                window.actions[:, :history_len])  # (batch, T_h, 6, dim)
+        # Edges come from the unmasked tokens; the masked slots' features are then hidden (Alg. 1).
+        history_graphs = self.graph_constructor(tokens)
+        slot_mask = self.masker.select(history_graphs, shard)  # (batch, n_slots)
+        visible = self.mask_token.apply_to_history(tokens, slot_mask)
+        memories = self.encoder([visible[:, t] for t in range(history_len)],
+                                [history_graphs.at(t) for t in range(history_len)])
+        recovered = self.masked_state_head(torch.stack(memories[1:], dim=1)[:, :, : c.n_slots])
+        loss_mask = masked_state_loss(recovered, window.slots[:, 1:history_len], slot_mask)
+        pred_slots, pred_proprio = self._future(memories[-1], window.actions[:, history_len - 1:])
+        loss_futu = future_loss(pred_slots, pred_proprio, window.slots[:, history_len:],
+                                window.proprio[:, history_len:], c.proprio_loss_weight)
+        return LossParts(c.lambda_mask * loss_mask + c.lambda_futu * loss_futu, loss_mask, loss_futu)

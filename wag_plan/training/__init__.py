@@ -1,0 +1,1 @@
+"""Training of the latent predictors (`wag-plan train`)."""

@@ -1,0 +1,113 @@
+"""`wag-plan train`: train a WaG or C-JEPA predictor on a dataset's cached slots.
+
+Flags map onto the frozen configs (``WagConfig`` / ``CJepaConfig`` and
+``TrainConfig``); a model flag left out keeps the dataclass default, so the
+defaults live in one place. Data-parallel: ``torchrun --nproc_per_node N -m
+wag_plan.cli train ...`` (``--batch-size`` is then the global batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from wag_plan.model.config import ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS, CJepaConfig, WagConfig
+from wag_plan.training.config import TrainConfig
+from wag_plan.training.loop import TrainOptions, train
+
+# flag destination -> config field, per predictor
+_SHARED_MODEL_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip": "frameskip",
+                       "mlp_width": "mlp_width", "mask_budget": "mask_budget", "lambda_mask": "lambda_mask",
+                       "lambda_futu": "lambda_futu", "proprio_loss_weight": "proprio_loss_weight"}
+_WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "masking": "masking",
+              "mask_scope": "mask_scope", "beyond_horizon": "beyond_horizon"}
+_CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
+                "attention": "attention"}
+_TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
+                "seed")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="train the latent predictor (WaG or C-JEPA) on cached slots",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
+    p.add_argument("--slots-hash", default="auto", help="slot cache DIR/slots/HASH; auto = the single one there")
+    p.add_argument("--predictor", choices=("wag", "cjepa"), default="wag")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<predictor>)")
+    p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop after this much wall time (the running epoch ends early and is validated)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or per-epoch lines")
+
+    t = p.add_argument_group("training (TrainConfig)")
+    defaults = TrainConfig()
+    t.add_argument("--epochs", type=int, default=defaults.epochs)
+    t.add_argument("--batch-size", type=int, default=defaults.batch_size, help="global batch")
+    t.add_argument("--lr-predictor", type=float, default=defaults.lr_predictor)
+    t.add_argument("--lr-proprio", type=float, default=defaults.lr_proprio)
+    t.add_argument("--lr-action", type=float, default=defaults.lr_action)
+    t.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    t.add_argument("--grad-clip", type=float, default=defaults.grad_clip)
+    t.add_argument("--seed", type=int, default=defaults.seed)
+
+    m = p.add_argument_group("model (WagConfig / CJepaConfig; left out = the config default)")
+    m.add_argument("--history-len", type=int, help="T_h")
+    m.add_argument("--pred-len", type=int, help="T_p")
+    m.add_argument("--frameskip", type=int)
+    m.add_argument("--mlp-width", type=int)
+    m.add_argument("--mask-budget", type=int, help="M")
+    m.add_argument("--lambda-mask", type=float)
+    m.add_argument("--lambda-futu", type=float)
+    m.add_argument("--proprio-loss-weight", type=float)
+    m.add_argument("--graph", choices=GRAPH_KINDS, help="wag only")
+    m.add_argument("--k", type=int, help="wag only: K neighbours")
+    m.add_argument("--masking", choices=MASKING_KINDS, help="wag only")
+    m.add_argument("--mask-scope", choices=MASK_SCOPES, help="wag only")
+    m.add_argument("--beyond-horizon", choices=BEYOND_HORIZON, help="wag only: rollout past T_p")
+    m.add_argument("--no-tgnn", action="store_true", help="wag only: ablate the temporal GNN")
+    m.add_argument("--no-memory-predictor", action="store_true", help="wag only: ablate the memory predictor")
+    m.add_argument("--depth", type=int, help="cjepa only")
+    m.add_argument("--heads", type=int, help="cjepa only")
+    m.add_argument("--dropout", type=float, help="cjepa only")
+    m.add_argument("--attention", choices=ATTENTION_KINDS, help="cjepa only: full (C-JEPA) or frame-causal")
+    p.set_defaults(func=run)
+
+
+def model_config_from_args(args: argparse.Namespace) -> WagConfig | CJepaConfig:
+    """The predictor config the flags ask for; a flag of the other predictor is an error."""
+    own, cls = (_WAG_FLAGS, WagConfig) if args.predictor == "wag" else (_CJEPA_FLAGS, CJepaConfig)
+    every = {**_WAG_FLAGS, **_CJEPA_FLAGS}
+    foreign = [f"--{dest.replace('_', '-')}" for dest in every if dest not in own and getattr(args, dest) is not None]
+    if args.predictor != "wag":
+        foreign += [flag for flag, on in (("--no-tgnn", args.no_tgnn),
+                                          ("--no-memory-predictor", args.no_memory_predictor)) if on]
+    if foreign:
+        raise ValueError(f"{', '.join(foreign)} do not apply to --predictor {args.predictor}")
+    fields: dict[str, Any] = {field: getattr(args, dest) for dest, field in own.items()
+                              if getattr(args, dest) is not None}
+    if args.predictor == "wag":
+        fields["tgnn"] = not args.no_tgnn
+        fields["memory_predictor"] = not args.no_memory_predictor
+    return cls(**fields)
+
+
+def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(**{name: getattr(args, name) for name in _TRAIN_FLAGS})
+
+
+def run(args: argparse.Namespace) -> int:
+    model_cfg = model_config_from_args(args)
+    options = TrainOptions(data_dir=args.data, out_dir=args.out or Path("runs") / args.predictor, model=model_cfg,
+                           train=train_config_from_args(args), slots_hash=args.slots_hash, device=args.device,
+                           resume=args.resume, max_minutes=args.max_minutes, progress=not args.no_progress)
+    summary = train(options)
+    if summary.main_process and summary.history:
+        last = summary.history[-1]
+        stop = " (stopped early by --max-minutes)" if summary.stopped_early else ""
+        print(f"wag-plan train: {args.predictor} predictor, {summary.epochs_done}/{options.train.epochs} epochs "
+              f"in {summary.seconds / 60:.1f} min{stop}; last val {last['val_loss']:.5f}, best val "
+              f"{summary.best_val_loss:.5f} at epoch {summary.best_epoch} -> {options.out_dir / 'best.pt'}")
+    return 0
+

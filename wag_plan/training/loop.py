@@ -1,0 +1,255 @@
+"""The predictor training loop: epochs over slot-cache windows, validation, checkpoints, resume.
+
+Determinism: every random draw derives from the seed. The epoch's window
+order from (seed, epoch); random masks from (seed, epoch, step) over the whole
+global batch; torch's global generator (dropout, uniform graphs) is reseeded
+from (seed, epoch, rank) at the start of each epoch. So a run resumed from
+``last.pt`` (model, optimizer, epoch counter, log) continues bit for bit as if
+it had never stopped, without carrying generator states around.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
+from wag_plan.model.checkpoint import PREDICTOR_KIND, build_predictor, checkpoint_dict
+from wag_plan.model.config import PredictorConfig
+from wag_plan.model.normalization import NormStats
+from wag_plan.model.rollout import LatentPredictor
+from wag_plan.training.config import TrainConfig
+from wag_plan.training.data import SplitWindows, read_dataset_meta, read_slot_cache_meta, resolve_slot_cache
+from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
+                                           shutdown_distributed, validation_batches)
+from wag_plan.training.logs import write_logs
+
+# Tags that keep the derived seeds of different uses apart.
+_TAG_STEP, _TAG_VALIDATION, _TAG_TORCH = 1, 2, 3
+
+
+def derived_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (numpy's SeedSequence mixes them)."""
+    return int(np.random.SeedSequence(list(parts)).generate_state(1, dtype=np.uint64)[0] & ((1 << 63) - 1))
+
+
+def seeded_generator(*parts: int) -> torch.Generator:
+    return torch.Generator().manual_seed(derived_seed(*parts))
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    data_dir: Path
+    out_dir: Path
+    model: PredictorConfig
+    train: TrainConfig
+    slots_hash: str = "auto"
+    device: str = "auto"
+    resume: bool = False
+    max_minutes: float | None = None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class TrainSummary:
+    epochs_done: int
+    best_epoch: int
+    best_val_loss: float
+    history: list[dict[str, Any]]
+    stopped_early: bool
+    seconds: float
+    main_process: bool
+
+
+def optimizer_param_groups(model: LatentPredictor, cfg: TrainConfig) -> list[dict[str, Any]]:
+    """The paper's three learning rates: proprio encoder, action encoder, everything else."""
+    proprio = list(model.tokenizer.proprio_encoder.parameters())
+    action = list(model.tokenizer.action_encoder.parameters())
+    encoder_ids = {id(p) for p in proprio + action}
+    rest = [p for p in model.parameters() if id(p) not in encoder_ids]
+    return [{"params": rest, "lr": cfg.lr_predictor, "name": "predictor"},
+            {"params": proprio, "lr": cfg.lr_proprio, "name": "proprio_encoder"},
+            {"params": action, "lr": cfg.lr_action, "name": "action_encoder"}]
+
+
+class _Budget:
+    """Wall-clock limit, agreed on by all processes (else one would wait forever for the others)."""
+
+    def __init__(self, max_minutes: float | None, ctx: Distributed) -> None:
+        self.deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+        self.ctx = ctx
+
+    def exhausted(self) -> bool:
+        if self.deadline is None:
+            return False
+        flag = torch.tensor([1.0 if time.monotonic() > self.deadline else 0.0], device=self.ctx.device)
+        self.ctx.all_reduce_sum(flag)
+        return bool(flag.item() > 0)
+
+
+def _sum_losses(ctx: Distributed, sums: torch.Tensor) -> list[float]:
+    """sums: (4,) = loss * n, mask * n, futu * n, n summed locally -> global means."""
+    ctx.all_reduce_sum(sums)
+    n = max(float(sums[3]), 1.0)
+    return [float(v) / n for v in sums[:3]]
+
+
+@torch.no_grad()
+def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx: Distributed,
+             seed: int) -> list[float]:
+    """Mean (total, mask, futu) loss over the split, masks drawn the same way every epoch."""
+    model.eval()
+    sums = torch.zeros(4, dtype=torch.float64, device=ctx.device)
+    for index, ids in enumerate(validation_batches(len(windows), batch_size, ctx.world_size)):
+        lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
+        shard = ctx.shard(len(ids), seeded_generator(_TAG_VALIDATION, seed, index))
+        parts = model(windows.batch(ids[lo:hi]).to(ctx.device), shard)
+        n = hi - lo
+        sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n,
+                             torch.tensor(float(n), device=ctx.device)]).to(sums)
+    return _sum_losses(ctx, sums)
+
+
+def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.optim.Optimizer,
+                 windows: SplitWindows, cfg: TrainConfig, epoch: int, ctx: Distributed, budget: _Budget,
+                 progress: bool) -> tuple[list[float], int, bool]:
+    """One pass over the epoch's batches. Returns mean losses, batches done, whether cut short."""
+    model.train()
+    torch.manual_seed(derived_seed(_TAG_TORCH, cfg.seed, epoch, ctx.rank))
+    batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch)
+    sums = torch.zeros(4, dtype=torch.float64, device=ctx.device)
+    bar = tqdm(batches, desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=not (progress and ctx.is_main),
+               leave=False, mininterval=1.0)
+    done, cut = 0, False
+    for step, ids in enumerate(bar):
+        lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
+        shard = ctx.shard(len(ids), seeded_generator(_TAG_STEP, cfg.seed, epoch, step))
+        parts = wrapped(windows.batch(ids[lo:hi]).to(ctx.device), shard)
+        optimizer.zero_grad(set_to_none=True)
+        parts.total.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        n = hi - lo
+        sums += torch.stack([parts.total.detach() * n, parts.mask.detach() * n, parts.futu.detach() * n,
+                             torch.tensor(float(n), device=ctx.device)]).to(sums)
+        done += 1
+        if step % 20 == 0:
+            bar.set_postfix(loss=f"{float(parts.total):.4f}")
+        if budget.exhausted():
+            cut = done < len(batches)
+            break
+    bar.close()
+    return _sum_losses(ctx, sums), done, cut
+
+
+def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptions, encoder_hash: str) -> None:
+    check_config_matches(path, checkpoint["config"], options.model.to_dict())
+    training = checkpoint.get("training")
+    if not isinstance(training, dict):
+        raise ValueError(f"{path} holds no training state; resume needs a last.pt")
+    check_config_matches(path, training["train_config"], options.train.identity())
+    if checkpoint.get("encoder_hash") != encoder_hash:
+        raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, "
+                         f"this run reads {encoder_hash!r}")
+
+
+def train(options: TrainOptions) -> TrainSummary:
+    """Train a predictor; writes RUN_DIR/{best.pt,last.pt,log.csv,log.json}."""
+    ctx = init_distributed(options.device)
+    try:
+        return _train(options, ctx)
+    finally:
+        shutdown_distributed(ctx)
+
+
+def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
+    started = time.monotonic()
+    cfg, model_cfg, out_dir = options.train, options.model, options.out_dir
+    if cfg.batch_size % ctx.world_size:
+        raise ValueError(f"--batch-size {cfg.batch_size} is the global batch; it must divide evenly over "
+                         f"{ctx.world_size} processes")
+    meta = read_dataset_meta(options.data_dir)
+    stats = NormStats.from_dataset_meta(meta, model_cfg.frameskip)
+    cache = read_slot_cache_meta(resolve_slot_cache(options.data_dir, options.slots_hash),
+                                 model_cfg.n_slots, model_cfg.slot_dim)
+    n_frames = model_cfg.history_len + model_cfg.pred_len
+    train_windows = SplitWindows(options.data_dir, cache, "train", n_frames, model_cfg.frameskip, stats)
+    val_windows = SplitWindows(options.data_dir, cache, "val", n_frames, model_cfg.frameskip, stats)
+    if len(train_windows) < cfg.batch_size:
+        raise ValueError(f"the train split has {len(train_windows)} windows of {n_frames} frames, fewer than "
+                         f"one batch of {cfg.batch_size}; lower --batch-size")
+    if len(val_windows) < ctx.world_size:
+        raise ValueError(f"the val split has {len(val_windows)} windows of {n_frames} frames; need >= "
+                         f"{ctx.world_size}")
+
+    torch.manual_seed(cfg.seed)  # same initial weights in every process
+    model = build_predictor(model_cfg).to(ctx.device)
+    optimizer = torch.optim.AdamW(optimizer_param_groups(model, cfg), weight_decay=cfg.weight_decay)
+    history: list[dict[str, Any]] = []
+    best_val, best_epoch, start_epoch = math.inf, 0, 1
+    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    if options.resume:
+        checkpoint = load_torch_checked(last_path, PREDICTOR_KIND)
+        _check_resumable(last_path, checkpoint, options, cache.encoder_hash)
+        model.load_state_dict(checkpoint["state_dict"])
+        training = checkpoint["training"]
+        optimizer.load_state_dict(training["optimizer"])
+        history = list(training["history"])
+        best_val, best_epoch = float(training["best_val_loss"]), int(training["best_epoch"])
+        start_epoch = int(checkpoint["epoch"]) + 1
+    elif last_path.exists():
+        raise ValueError(f"{out_dir} already holds a run (last.pt); pass --resume to continue it or choose "
+                         "another --out")
+
+    wrapped: nn.Module = model
+    if ctx.active:
+        wrapped = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+    header = {"predictor_config": model_cfg.to_dict(), "train_config": cfg.to_dict(),
+              "data": {"data_dir": str(options.data_dir), "encoder_hash": cache.encoder_hash,
+                       "train_windows": len(train_windows), "val_windows": len(val_windows),
+                       "world_size": ctx.world_size},
+              "epoch_definition": "one pass over all full global batches of the train split's windows"}
+    budget = _Budget(options.max_minutes, ctx)
+    stopped_early = False
+    for epoch in range(start_epoch, cfg.epochs + 1):
+        epoch_start = time.monotonic()
+        train_losses, n_batches, cut = _train_epoch(wrapped, model, optimizer, train_windows, cfg, epoch, ctx,
+                                                    budget, options.progress)
+        val_losses = evaluate(model, val_windows, cfg.batch_size, ctx, cfg.seed)
+        improved = val_losses[0] < best_val
+        if improved:
+            best_val, best_epoch = val_losses[0], epoch
+        row = {"epoch": epoch, "train_loss": train_losses[0], "train_mask": train_losses[1],
+               "train_futu": train_losses[2], "val_loss": val_losses[0], "val_mask": val_losses[1],
+               "val_futu": val_losses[2], "seconds": round(time.monotonic() - epoch_start, 3),
+               "batches": n_batches, "partial": cut, "best": improved}
+        history.append(row)
+        if ctx.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            if improved:
+                save_torch_atomic(best_path, checkpoint_dict(model, stats, cache.encoder_hash, epoch, val_losses[0]))
+            training = {"optimizer": optimizer.state_dict(), "train_config": cfg.identity(), "history": history,
+                        "best_val_loss": best_val, "best_epoch": best_epoch}
+            save_torch_atomic(last_path, checkpoint_dict(model, stats, cache.encoder_hash, epoch, val_losses[0],
+                                                         training))
+            write_logs(out_dir, history, {**header, "best_epoch": best_epoch, "best_val_loss": best_val})
+            if options.progress:
+                tqdm.write(f"epoch {epoch}/{cfg.epochs}: train {train_losses[0]:.5f} val {val_losses[0]:.5f} "
+                           f"(mask {val_losses[1]:.5f}, futu {val_losses[2]:.5f}){' best' if improved else ''} "
+                           f"{row['seconds']:.1f}s")
+        ctx.barrier()
+        if cut or budget.exhausted():
+            stopped_early = epoch < cfg.epochs or cut
+            break
+    return TrainSummary(len(history), best_epoch, best_val, history, stopped_early, time.monotonic() - started,
+                        ctx.is_main)
