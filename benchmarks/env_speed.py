@@ -22,7 +22,7 @@ machine, with the wall-clock rate beside it):
 
 Columns: state-only observations, 64 x 64 and 96 x 96 pixel observations. All
 envs use the same relative actions (targets = agent + 100 x U(-0.3, 0.3)^2) from
-the same seed; episodes are reset when they end.
+the same seed; episodes are reset when they end or after 300 steps.
 """
 
 from __future__ import annotations
@@ -60,6 +60,7 @@ from envs.physics import K_P, K_V, SIM_DT, SUBSTEPS, PushTWorld  # noqa: E402
 
 MODES = (("state", 0), ("pixels", 64), ("pixels", 96))
 ACTION_SCALE = 0.3
+EPISODE_STEPS = 300  # the registered TimeLimit
 
 
 # --- the naive baseline --------------------------------------------------------------------------
@@ -109,7 +110,7 @@ class NaivePushT:
 
     def step(self, action: np.ndarray):
         agent, space = self.world.agent, self.world.space
-        target = agent.position + Vec2d(*(100.0 * action))
+        target = agent.position + Vec2d(*(100.0 * np.asarray(action, dtype=np.float64)))
         for _ in range(SUBSTEPS):
             acceleration = K_P * (target - agent.position) + K_V * (Vec2d(0, 0) - agent.velocity)
             agent.velocity += acceleration * SIM_DT
@@ -152,10 +153,15 @@ def run_gym(make: Callable[[], gym.Env], actions: np.ndarray) -> Rates:
     env.reset(seed=0)
 
     def loop() -> None:
+        t = 0
         for a in actions:
             _, _, terminated, truncated, _ = env.step(a)
-            if terminated or truncated:
+            t += 1
+            # Every env ends its episodes after EPISODE_STEPS (as the registered TimeLimit
+            # does), so wrapped and bare envs run the very same trajectories.
+            if terminated or truncated or t == EPISODE_STEPS:
                 env.reset()
+                t = 0
     return _timed(loop, len(actions))
 
 
@@ -164,10 +170,13 @@ def run_naive(size: int, actions: np.ndarray) -> Rates:
     env.reset(rng)
 
     def loop() -> None:
+        t = 0
         for a in actions:
             _, _, terminated, _, _ = env.step(a)
-            if terminated:
+            t += 1
+            if terminated or t == EPISODE_STEPS:
                 env.reset(rng)
+                t = 0
     return _timed(loop, len(actions))
 
 
@@ -193,10 +202,13 @@ for name, kw in (("state", dict(obs_type="state")), ("pixels 64", dict(obs_type=
     env.reset(seed=0)
     inner = env.unwrapped
     wall, cpu = time.perf_counter(), time.process_time()
+    t = 0
     for a in acts:
         _, _, term, trunc, _ = env.step(np.array(inner.agent.position) + 100.0 * a)
-        if term or trunc:
+        t += 1
+        if term or trunc or t == 300:
             env.reset()
+            t = 0
     out[name] = [n / (time.process_time() - cpu), n / (time.perf_counter() - wall)]
 print(json.dumps(out))
 """

@@ -117,9 +117,12 @@ class ResolvedBounds:
         """
         mean4, std4 = mean.unsqueeze(1), std.unsqueeze(1)
         if not self.is_bounded or self.mode == "clip":
-            # In place: the noise buffer is private to this call and large.
-            samples = noise.mul_(std4).add_(mean4)
-            return self.clamp_samples(samples)
+            # Written over the noise buffer (private to this call and large): one
+            # fused pass instead of an allocation or two in-place passes.
+            samples = torch.addcmul(mean4, std4, noise, out=noise)
+            if self.is_bounded:
+                samples.clamp_(_per_sample(self.low), _per_sample(self.high))
+            return samples
         return self._truncated(mean4, std4, noise)
 
     def _truncated(self, mean: Tensor, std: Tensor, noise: Tensor) -> Tensor:

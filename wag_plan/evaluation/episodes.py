@@ -9,12 +9,14 @@ the goal is the state ``goal_offset`` env steps later IN THE SAME trajectory,
 i.e. global row ``start + goal_offset``.
 
 Goals are not read from the recording but replayed: the env is restored to the
-recorded start snapshot exactly (``sim_state``) and the recorded RELATIVE
-actions are executed in a relative-mode env (the planner's own action
-convention, and float32 relative actions round 100x less than float32 absolute
-targets). The replayed goal is therefore exactly reachable from the start; its
-deviation from the recorded state (solver warm-start impulses are not in a
-snapshot) is measured and reported.
+recorded start snapshot exactly (``sim_state``) and the recorded ABSOLUTE PD
+targets (``action_abs``) are executed in an absolute-mode env. The collector
+executes exactly those float32 targets, so this is the recorded trajectory's
+own input; the relative actions are derived values (``(target - pos) / 100``
+rounded to float32). The replayed goal is therefore exactly reachable from the
+start; its deviation from the recorded state (pymunk's cached contact impulses
+are not part of a snapshot, and contact-rich pushes amplify that) is measured
+and reported.
 
 The bundle (``episodes.npz``) holds only what evaluation needs (sim states,
 states and actions of the rows) plus the render settings and the train-split
@@ -40,7 +42,7 @@ BUNDLE_KIND = "wag_plan_eval_episodes"
 # windows of the seeds below are kept.
 WHOLE_SPLIT_MAX_BYTES = 32 * 2**20
 WINDOW_SEEDS: tuple[int, ...] = tuple(range(10))
-_ROW_ARRAYS = ("sim_state", "state", "action_rel")
+_ROW_ARRAYS = ("sim_state", "state", "action_rel", "action_abs")
 
 
 def valid_start_rows(episode_ends: np.ndarray, goal_offset: int) -> np.ndarray:
@@ -82,7 +84,8 @@ class EpisodeBundle:
 
     episode_ends: (E,) cumulative exclusive ends of the FULL split (the sampler's domain).
     rows:         (M,) increasing global row ids present below (all rows, or the windows).
-    sim_state:    (M, 10) float64 exact snapshots; state: (M, 7) float32; action_rel: (M, 2) float32.
+    sim_state:    (M, 10) float64 exact snapshots; state: (M, 7) float32;
+    action_rel / action_abs: (M, 2) float32 relative actions / absolute PD targets (px).
     meta:         render_size, with_target, action_rel_mean/std (2,), proprio_mean/std (4,), source.
     """
 
@@ -91,6 +94,7 @@ class EpisodeBundle:
     sim_state: np.ndarray
     state: np.ndarray
     action_rel: np.ndarray
+    action_abs: np.ndarray
     meta: dict[str, Any]
 
     @property
@@ -112,12 +116,12 @@ class EpisodeBundle:
         return idx
 
     def window(self, start_rows: np.ndarray, goal_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Start snapshots (n, 10), the recorded relative actions (n, goal_offset, 2) and the
+        """Start snapshots (n, 10), the recorded absolute targets (n, goal_offset, 2) and the
         recorded goal snapshots (n, 10) of the windows starting at ``start_rows``."""
         start_rows = np.asarray(start_rows, dtype=np.int64)
         steps = start_rows[:, None] + np.arange(goal_offset + 1)[None, :]
         idx = self._index(steps)
-        return self.sim_state[idx[:, 0]], self.action_rel[idx[:, :-1]], self.sim_state[idx[:, -1]]
+        return self.sim_state[idx[:, 0]], self.action_abs[idx[:, :-1]], self.sim_state[idx[:, -1]]
 
 
 def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
@@ -177,6 +181,7 @@ def export_bundle(dataset_dir: str | os.PathLike, out_path: str | os.PathLike, *
         "mode": mode,
         "split": split,
         "goal_offset": goal_offset,
+        "replay_actions": "action_abs (absolute-mode env)",
         "window_seeds": list(window_seeds) if mode == "windows" else None,
         "window_episodes": window_episodes if mode == "windows" else None,
         "render_size": int(meta.get("render_size", env_meta.get("render_size", 64))),
@@ -193,6 +198,7 @@ def export_bundle(dataset_dir: str | os.PathLike, out_path: str | os.PathLike, *
                      sim_state=np.asarray(arrays["sim_state"][rows], dtype=np.float64),
                      state=np.asarray(arrays["state"][rows], dtype=np.float32),
                      action_rel=np.asarray(arrays["action_rel"][rows], dtype=np.float32),
+                     action_abs=np.asarray(arrays["action_abs"][rows], dtype=np.float32),
                      meta=np.frombuffer(json.dumps(bundle_meta).encode(), dtype=np.uint8))
     return bundle_meta
 
@@ -224,7 +230,7 @@ class EvalEpisode:
     """One start/goal pair, with its goal replayed in the simulator.
 
     start_sim / goal_sim: (10,) snapshots; goal_state: (7,) observation state of the goal
-    (angle wrapped to [0, 2 pi)); actions_rel: (goal_offset, 2) the recorded actions.
+    (angle wrapped to [0, 2 pi)); actions_abs: (goal_offset, 2) the recorded absolute targets.
     goal_deviation: max |replayed - recorded| over the goal's positions (px) and angle (rad).
     """
 
@@ -237,7 +243,7 @@ class EvalEpisode:
     start_sim: np.ndarray
     goal_sim: np.ndarray
     goal_state: np.ndarray
-    actions_rel: np.ndarray
+    actions_abs: np.ndarray
     goal_deviation: float
 
 
@@ -247,12 +253,12 @@ def observation_state(sim_state: np.ndarray) -> np.ndarray:
     return np.concatenate([s[..., 0:4], np.mod(s[..., 4:5], 2 * np.pi), s[..., 5:7]], axis=-1)
 
 
-def replay_goal(env: PushTEnv, start_sim: np.ndarray, actions_rel: np.ndarray) -> np.ndarray:
-    """Restore ``start_sim`` exactly, execute the relative actions, return the final snapshot (10,)."""
-    if env.action_mode != "relative":
-        raise ValueError("goals are replayed with relative actions: use a relative-mode env")
+def replay_goal(env: PushTEnv, start_sim: np.ndarray, actions_abs: np.ndarray) -> np.ndarray:
+    """Restore ``start_sim`` exactly, execute the absolute targets, return the final snapshot (10,)."""
+    if env.action_mode != "absolute":
+        raise ValueError("goals are replayed with the recorded absolute targets: use an absolute-mode env")
     env.reset(options={"sim_state": start_sim})
-    for a in actions_rel:
+    for a in actions_abs:
         env.step(np.asarray(a, dtype=np.float64))
     return env.get_state()
 
@@ -264,7 +270,7 @@ def build_episodes(bundle: EpisodeBundle, seed: int, n: int, goal_offset: int) -
     starts = sample_start_rows(bundle.episode_ends, seed, n, goal_offset)
     episode, step = episode_and_step(bundle.episode_ends, starts)
     start_sim, actions, recorded_goal = bundle.window(starts, goal_offset)
-    env = PushTEnv(obs_type="state", action_mode="relative", render_size=bundle.render_size,
+    env = PushTEnv(obs_type="state", action_mode="absolute", render_size=bundle.render_size,
                    with_target=bundle.with_target)
     out = []
     for i in range(n):
@@ -273,5 +279,5 @@ def build_episodes(bundle: EpisodeBundle, seed: int, n: int, goal_offset: int) -
         out.append(EvalEpisode(seed=seed, index=i, start_row=int(starts[i]), goal_row=int(starts[i] + goal_offset),
                                episode=int(episode[i]), step=int(step[i]), start_sim=start_sim[i].copy(),
                                goal_sim=goal_sim, goal_state=observation_state(goal_sim),
-                               actions_rel=actions[i].copy(), goal_deviation=deviation))
+                               actions_abs=actions[i].copy(), goal_deviation=deviation))
     return out

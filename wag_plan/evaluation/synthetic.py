@@ -107,24 +107,23 @@ def _rollout_episode(env: PushTEnv, pusher: ScriptedPusher, length: int, seed: i
     rows: dict[str, list] = {k: [] for k in ("pixels", "state", "proprio", "action_rel", "action_abs", "sim_state")}
     for _ in range(length):
         sim = env.get_state()
-        target = pusher.target(obs["state"].astype(np.float64))
-        # Store the executed relative action in float32 and execute exactly that value, so a
-        # replay of the stored actions reproduces the trajectory.
-        rel = ((target - sim[:2]) / RELATIVE_ACTION_SCALE).astype(np.float32)
+        # As the collector: execute exactly the stored float32 absolute target, so that a replay
+        # of the stored targets reproduces the trajectory; the relative action is derived.
+        target = pusher.target(obs["state"].astype(np.float64)).astype(np.float32)
         rows["pixels"].append(obs["pixels"])
         rows["state"].append(obs["state"])
         rows["proprio"].append(obs["proprio"])
         rows["sim_state"].append(sim)
-        rows["action_rel"].append(rel)
-        rows["action_abs"].append((sim[:2] + RELATIVE_ACTION_SCALE * rel.astype(np.float64)).astype(np.float32))
-        obs, *_ = env.step(rel)
+        rows["action_abs"].append(target)
+        rows["action_rel"].append(((target.astype(np.float64) - sim[:2]) / RELATIVE_ACTION_SCALE).astype(np.float32))
+        obs, *_ = env.step(target.astype(np.float64))
     return {k: np.stack(v) for k, v in rows.items()}
 
 
 def write_scripted_dataset(out_dir: str | Path, config: ScriptedPushConfig = ScriptedPushConfig()) -> Path:
     """Collect train and val splits of scripted pushes into ``out_dir`` (FORMATS.md layout)."""
     out = Path(out_dir)
-    env = PushTEnv(obs_type="dict", action_mode="relative", render_size=config.render_size)
+    env = PushTEnv(obs_type="dict", action_mode="absolute", render_size=config.render_size)
     rng = np.random.default_rng(config.seed)
     splits = {"train": config.n_train_episodes, "val": config.n_val_episodes}
     split_meta, stats = {}, {}
@@ -152,7 +151,7 @@ def write_scripted_dataset(out_dir: str | Path, config: ScriptedPushConfig = Scr
     meta = {
         "format_version": 1,
         "render_size": config.render_size,
-        "env": {"action_mode": "relative", "render_size": config.render_size, "with_target": True},
+        "env": {"render_size": config.render_size, "with_target": True},
         "policy": {"name": "scripted-push", **asdict(config)},
         "seed": config.seed,
         "wag_plan_version": "synthetic",
