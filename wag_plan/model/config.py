@@ -26,8 +26,9 @@ MASK_SCOPES: tuple[str, ...] = ("batch", "instance")
 BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 
-# Width of the paper's MLPs. Our default is narrower so that planning (300
-# candidates x 5 steps) fits in 30 ms on 2 CPU cores; see benchmarks/predictor.py.
+# Width of the paper's MLPs. WaG's default is 128 so that one planning call
+# (300 candidates x 5 steps, ~2.7 GFLOP at 128 against ~31 at 2048) fits in
+# 30 ms on 2 CPU cores; see benchmarks/predictor.py for both widths.
 PAPER_MLP_WIDTH = 2048
 
 
@@ -75,7 +76,7 @@ class WagConfig:
     mask_budget: int = 1  # M
     tgnn: bool = True
     memory_predictor: bool = True
-    mlp_width: int = 256
+    mlp_width: int = 128  # paper: 2048; see PAPER_MLP_WIDTH
     proprio_head_width: int = 128
     lambda_mask: float = 1.0
     lambda_futu: float = 1.0

@@ -144,7 +144,7 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
                              torch.tensor(float(n), device=ctx.device)]).to(sums)
         done += 1
         if step % 20 == 0:
-            bar.set_postfix(loss=f"{float(parts.total):.4f}")
+            bar.set_postfix(loss=f"{parts.total.item():.4f}")
         if budget.exhausted():
             cut = done < len(batches)
             break

@@ -1,0 +1,223 @@
+"""`wag-plan reproduce`: the whole pipeline, with the defaults that made the shipped checkpoint.
+
+Stages run in order, each one an ordinary ``wag-plan`` command (so every
+figure can be rerun by hand): collect, data-stats, train-encoder,
+encoder-report, encode, train, export-episodes, then the checkpoint folder is
+assembled, evaluated, and its ``provenance.json`` written.
+
+Resume: ``OUT/stages.json`` records each stage as started or finished (with
+its command line and wall time). Rerunning the same command skips finished
+stages and restarts an interrupted one with its own ``--resume``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from wag_plan.atomic_io import write_json_atomic
+
+STAGES_FILE = "stages.json"
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Budgets of the shipped run; they fit the whole pipeline into 2.5 hours on 2 CPU cores."""
+
+    seed: int = 0
+    workers: int = 2
+    encoder_kind: str = "supervised"
+    encoder_minutes: float = 40.0
+    predictor: str = "wag"
+    predictor_epochs: int = 30
+    predictor_minutes: float = 35.0
+    eval_seeds: tuple[int, ...] = (0, 1, 2)
+    device: str = "auto"
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    argv: list[str]
+    resume_flag: str | None  # flag that makes the command continue an interrupted run
+
+
+class StageLog:
+    """``OUT/stages.json``: what has run, how, and for how long (rewritten atomically)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.entries: dict[str, dict[str, Any]] = json.loads(path.read_text()) if path.is_file() else {}
+
+    def status(self, name: str) -> str | None:
+        return self.entries.get(name, {}).get("status")
+
+    def record(self, name: str, **fields: Any) -> None:
+        self.entries.setdefault(name, {}).update(fields)
+        write_json_atomic(self.path, self.entries)
+
+
+def _paths(out: Path) -> dict[str, Path]:
+    return {
+        "data": out / "data",
+        "encoder": out / "encoder.pt",
+        "predictor_run": out / "predictor",
+        "checkpoint": out / "checkpoint",
+        "eval": out / "eval",
+        "data_stats": out / "data_stats.json",
+        "encoder_report": out / "encoder_report.json",
+    }
+
+
+def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
+    """The command lines of the pipeline, in order."""
+    p = _paths(out)
+    ckpt = p["checkpoint"]
+    seeds = [str(s) for s in cfg.eval_seeds]
+    return [
+        Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
+                          "--seed", str(cfg.seed)], "--resume"),
+        Stage("data-stats", ["data-stats", str(p["data"]), "--json", str(p["data_stats"]),
+                             "--preview", str(out / "data_preview.png")], None),
+        Stage("train-encoder", ["train-encoder", "--data", str(p["data"]), "--out", str(p["encoder"]),
+                                "--kind", cfg.encoder_kind, "--minutes", str(cfg.encoder_minutes),
+                                "--device", cfg.device, "--seed", str(cfg.seed)], "--resume"),
+        Stage("encoder-report", ["encoder-report", "--checkpoint", str(p["encoder"]), "--data", str(p["data"]),
+                                 "--json", str(p["encoder_report"]), "--png", str(out / "encoder_report.png")],
+              None),
+        Stage("encode", ["encode", "--data", str(p["data"]), "--checkpoint", str(p["encoder"]),
+                         "--device", cfg.device], None),
+        Stage("train", ["train", "--data", str(p["data"]), "--predictor", cfg.predictor,
+                        "--out", str(p["predictor_run"]), "--epochs", str(cfg.predictor_epochs),
+                        "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
+                        "--seed", str(cfg.seed), "--no-progress"], "--resume"),
+        Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
+                                  "--out", str(ckpt / "episodes.npz")], None),
+        Stage("evaluate", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
+                           "--out", str(p["eval"]), "--device", cfg.device], None),
+    ]
+
+
+def _run_stage(stage: Stage, log: StageLog) -> None:
+    argv = list(stage.argv)
+    if log.status(stage.name) == "started" and stage.resume_flag:
+        argv.append(stage.resume_flag)
+    log.record(stage.name, status="started", argv=["wag-plan", *argv])
+    print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
+    start = time.time()
+    # A subprocess per stage: each command owns its process (threads, progress bars, memory).
+    result = subprocess.run([sys.executable, "-m", "wag_plan", *argv])
+    if result.returncode != 0:
+        raise RuntimeError(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
+                           "with the same arguments to resume")
+    log.record(stage.name, status="finished", wall_s=round(time.time() - start, 1))
+
+
+def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
+    """Copy the encoder and the best predictor into OUT/checkpoint (episodes are exported there)."""
+    p = _paths(out)
+    ckpt = p["checkpoint"]
+    ckpt.mkdir(parents=True, exist_ok=True)
+    for src, name in ((p["encoder"], "encoder.pt"), (p["predictor_run"] / "best.pt", f"{cfg.predictor}.pt")):
+        tmp = ckpt / f".{name}.tmp"
+        shutil.copyfile(src, tmp)
+        tmp.replace(ckpt / name)
+    return ckpt
+
+
+def _versions() -> dict[str, str]:
+    import numpy
+    import pymunk
+    import torch
+
+    import wag_plan
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        commit = ""
+    return {"wag_plan": wag_plan.__version__, "git_commit": commit, "python": platform.python_version(),
+            "torch": torch.__version__, "numpy": numpy.__version__, "pymunk": pymunk.version,
+            "platform": platform.platform()}
+
+
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: list[str]) -> Path:
+    """OUT/checkpoint/provenance.json from the stage log and the stages' own JSON outputs."""
+    p = _paths(out)
+    train_log = _read_json(p["predictor_run"] / "log.json") or {}
+    results = _read_json(p["eval"] / "results.json") or {}
+    data_meta = _read_json(p["data"] / "meta.json") or {}
+    provenance = {
+        "command": command,
+        "config": asdict(cfg),
+        "stages": log.entries,
+        "versions": _versions(),
+        "dataset": {"meta": {k: data_meta.get(k) for k in ("seed", "render_size", "splits", "policy", "stats")},
+                    "stats": _read_json(p["data_stats"])},
+        "encoder": {"kind": cfg.encoder_kind, "metrics": _read_json(p["encoder_report"])},
+        "predictor": {"kind": cfg.predictor, "training_log": train_log},
+        "evaluate": {k: v for k, v in results.items() if k != "episodes"},
+    }
+    path = p["checkpoint"] / "provenance.json"
+    write_json_atomic(path, provenance)
+    return path
+
+
+def run(cfg: ReproduceConfig, out: Path, command: list[str]) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    log = StageLog(out / STAGES_FILE)
+    stages = pipeline_stages(cfg, out)
+    for stage in stages:
+        if stage.name == "evaluate" and log.status("assemble") != "finished":
+            assemble_checkpoint(cfg, out)
+            log.record("assemble", status="finished")
+        if log.status(stage.name) == "finished":
+            print(f"[reproduce] {stage.name}: done earlier, skipped", flush=True)
+            continue
+        _run_stage(stage, log)
+    path = write_provenance(cfg, out, log, command)
+    total = sum(e.get("wall_s", 0.0) for e in log.entries.values())
+    results = _read_json(_paths(out)["eval"] / "results.json") or {}
+    print(f"reproduce: checkpoint {path.parent} ({total / 60:.1f} min of stages); mean success "
+          f"{results.get('mean_success_rate', float('nan')):.3f} over seeds {list(cfg.eval_seeds)}")
+    return path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    defaults = ReproduceConfig()
+    p = subparsers.add_parser(
+        "reproduce", help="run the whole pipeline (collect .. evaluate) and assemble a checkpoint",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True, help="run folder; rerun the same command to resume")
+    p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--workers", type=int, default=defaults.workers)
+    p.add_argument("--encoder-kind", choices=("supervised", "unsupervised", "state"), default=defaults.encoder_kind)
+    p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
+    p.add_argument("--predictor", choices=("wag", "cjepa"), default=defaults.predictor)
+    p.add_argument("--predictor-epochs", type=int, default=defaults.predictor_epochs)
+    p.add_argument("--predictor-minutes", type=float, default=defaults.predictor_minutes)
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
+    p.add_argument("--device", default=defaults.device)
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    cfg = ReproduceConfig(seed=args.seed, workers=args.workers, encoder_kind=args.encoder_kind,
+                          encoder_minutes=args.encoder_minutes, predictor=args.predictor,
+                          predictor_epochs=args.predictor_epochs, predictor_minutes=args.predictor_minutes,
+                          eval_seeds=tuple(args.eval_seeds), device=args.device)
+    run(cfg, args.out, ["wag-plan", *sys.argv[1:]])
+    return 0
