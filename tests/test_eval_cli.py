@@ -108,3 +108,30 @@ def test_bad_input_gives_clear_errors(checkpoint, tmp_path, capsys):
 
     with pytest.raises(SystemExit):
         main(["evaluate", "--planner", "gradient"])
+
+
+def test_video_with_a_decoder_shows_the_prediction_panel(dataset, checkpoint, tmp_path):
+    """An UNTRAINED slot autoencoder (it has a decoder) + a tiny predictor on its hash."""
+    import math
+
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.encoders import SlotAutoencoder, SlotEncoderConfig
+    from wag_plan.model import NormStats, WagConfig, build_predictor, checkpoint_dict
+
+    ck = tmp_path / "slot"
+    ck.mkdir()
+    encoder = SlotAutoencoder(SlotEncoderConfig())
+    save_torch_atomic(ck / "encoder.pt", encoder.checkpoint())
+    stats = NormStats.from_dataset_meta(json.loads((dataset / "meta.json").read_text()), frameskip=5)
+    predictor = build_predictor(WagConfig(mlp_width=32, proprio_head_width=16))
+    save_torch_atomic(ck / "wag.pt", checkpoint_dict(predictor, stats, encoder.encoder_hash(), 0, math.nan))
+    shutil.copy(checkpoint / "episodes.npz", ck / "episodes.npz")
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ck), "--out", str(tmp_path / "r"),
+                 "--video", str(tmp_path / "v"), "--video-episodes", "1", *FAST, "--episodes", "1",
+                 "--samples", "4", "--iterations", "1"]) == 0
+    res = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert res["observation"] == "pixels"
+    (video,) = (tmp_path / "v").glob("*.mp4")
+    cap = cv2.VideoCapture(str(video))
+    assert cap.get(cv2.CAP_PROP_FRAME_WIDTH) == 2 * cap.get(cv2.CAP_PROP_FRAME_HEIGHT)  # observed | predicted
+    cap.release()

@@ -109,3 +109,11 @@ def test_cjepa_trains_through_the_cli(data_dir: Path, tmp_path: Path) -> None:
                  "--batch-size", "64", "--depth", "1", "--heads", "4", "--mlp-width", "64", "--no-progress",
                  "--device", "cpu"]) == 0
     assert load_predictor(out / "best.pt").raw["config"]["predictor"] == "cjepa"
+
+
+def test_max_minutes_cuts_the_epoch_and_still_checkpoints(data_dir: Path, tmp_path: Path) -> None:
+    options = _options(data_dir, tmp_path / "budget", epochs=5)
+    summary = train(TrainOptions(**{**options.__dict__, "max_minutes": 0.0}))
+    assert summary.stopped_early and len(summary.history) == 1
+    assert summary.history[0]["partial"] and summary.history[0]["batches"] == 1
+    assert (tmp_path / "budget" / "best.pt").is_file() and (tmp_path / "budget" / "last.pt").is_file()

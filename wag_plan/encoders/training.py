@@ -121,13 +121,14 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     model = SlotAutoencoder(model_cfg).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
-    step, trained_s, best_score, history = 0, 0.0, -math.inf, []
+    step, trained_s, cpu_s, best_score, history = 0, 0.0, 0.0, -math.inf, []
     if resume and state_path.is_file():
         st = load_torch_checked(state_path, TRAIN_STATE_KIND)
         check_config_matches(state_path, st["config"], asdict(model_cfg))
         model.load_state_dict(st["state_dict"])
         opt.load_state_dict(st["optimizer"])
         step, trained_s, best_score, history = st["step"], st["trained_s"], st["best_score"], list(st["history"])
+        cpu_s = st.get("trained_cpu_s", 0.0)
         rng = np.random.default_rng([cfg.seed, step])   # fresh but reproducible stream after a resume
     elif resume:
         print(f"no training state at {state_path}: starting from scratch")
@@ -135,7 +136,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     vrows = _val_rows(len(val), cfg.val_frames)
     vpix, _, vmasks = val.batch(vrows)
     supervised = objective == "supervised"
-    t_start = time.monotonic()
+    t_start, cpu_start = time.monotonic(), time.process_time()
     deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
     target = steps if steps is not None else None
     bar = tqdm(total=target, initial=step if target else 0, disable=not progress, desc=f"train {objective}",
@@ -146,23 +147,27 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         nonlocal best_score, best_info
         m = evaluate(model, vpix, vmasks)
         now_s = trained_s + time.monotonic() - t_start
-        entry = {"step": step, "train_s": round(now_s, 1), **{k: m[k] for k in
+        # CPU seconds of this process (all threads): on a shared machine wall clock overstates the cost.
+        now_cpu = cpu_s + time.process_time() - cpu_start
+        entry = {"step": step, "train_s": round(now_s, 1), "train_cpu_s": round(now_cpu, 1), **{k: m[k] for k in
                  ("score", "fg_ari", "iou_agent", "iou_block", "iou_goal_zone", "slot_order_consistency",
                   "dec_score", "dec_fg_ari", "dec_iou_agent", "dec_iou_block", "recon_mse")}}
         history.append(entry)
-        bar.write(f"[val] step {step} t={now_s / 60:.1f} min score {m['score']:.3f} fg_ari {m['fg_ari']:.3f} "
+        bar.write(f"[val] step {step} t={now_s / 60:.1f} min (cpu {now_cpu / 60:.1f}) score {m['score']:.3f} fg_ari {m['fg_ari']:.3f} "
                   f"iou agent {m['iou_agent']:.3f} block {m['iou_block']:.3f} goal {m['iou_goal_zone']:.3f} "
                   f"order {m['slot_order_consistency']:.3f} | decoder fg_ari {m['dec_fg_ari']:.3f} iou agent "
                   f"{m['dec_iou_agent']:.3f} block {m['dec_iou_block']:.3f} | mse {m['recon_mse']:.4f}")
         if m["score"] > best_score:
             best_score = m["score"]
             best_info = {"objective": objective, "step": step, "train_s": round(now_s, 1),
+                         "train_cpu_s": round(now_cpu, 1),
                          "val": {k: v for k, v in m.items() if isinstance(v, (int, float, bool))},
                          "train_config": asdict(cfg), "data_dir": str(data_dir)}
             save_torch_atomic(out, model.checkpoint(best_info))
         save_torch_atomic(state_path, {"kind": TRAIN_STATE_KIND, "config": asdict(model_cfg),
                                        "state_dict": model.state_dict(), "optimizer": opt.state_dict(),
-                                       "step": step, "trained_s": now_s, "best_score": best_score,
+                                       "step": step, "trained_s": now_s, "trained_cpu_s": now_cpu,
+                                       "best_score": best_score,
                                        "history": history})
 
     model.train()

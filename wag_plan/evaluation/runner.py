@@ -27,8 +27,9 @@ from wag_plan.evaluation.store import ResultStore, file_digest
 
 HISTORY_PADDING = ("episode start: missing history frames repeat the start frame, missing actions are the "
                    "zero relative action (the agent stood still), z-scored by the model")
-GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the recorded relative actions "
-               "replayed in a relative-mode env; goal image rendered from it at the dataset's render settings")
+GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the 25 recorded absolute targets "
+               "(action_abs, the values the collector executed) replayed in an absolute-mode env; goal image "
+               "rendered from it at the dataset's render settings, goal proprio from its state")
 
 
 @dataclass(frozen=True)
