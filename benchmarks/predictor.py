@@ -10,7 +10,9 @@ CPU, the growth of the peak RSS over the process's own baseline (taken after
 building the model, the optimizer and the data), on GPU
 ``torch.cuda.max_memory_allocated``. ``rollout_ms`` is the median latency of one
 planning call: 300 candidates x 5 steps from a shared history of 3 frames,
-under ``torch.inference_mode``.
+under ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all
+threads, which a busy shared machine inflates less than the wall time). The
+load average is recorded beside the numbers.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from wag_plan.model import CJepaConfig, WagConfig, WindowBatch, build_predictor
 from wag_plan.model.config import PAPER_MLP_WIDTH
@@ -74,42 +77,62 @@ def train_worker(name: str, batches: int, device: torch.device) -> dict[str, Any
     step(data[0])  # warm-up (allocator, optimizer state)
     if device.type == "cuda":
         torch.cuda.synchronize()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(batches):
         step(data[i % len(data)])
     if device.type == "cuda":
         torch.cuda.synchronize()
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else _peak_rss_mib()) - base
-    return {"epoch_s": seconds, "peak_mib": peak, "step_ms": 1000 * seconds / batches,
+    return {"epoch_s": seconds, "epoch_cpu_s": cpu_seconds, "peak_mib": peak, "step_ms": 1000 * seconds / batches,
             "parameters": sum(p.numel() for p in model.parameters())}
 
 
 def rollout_ms(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
                horizon: int = 5, shared_history: bool = True) -> float:
-    """Median latency of one planning rollout call."""
+    """Median wall-clock latency of one planning rollout call (ms)."""
+    return rollout_timing(config, device, repeats, candidates, horizon, shared_history)[0]
+
+
+def rollout_timing(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
+                   horizon: int = 5, shared_history: bool = True) -> tuple[float, float]:
+    """Median wall-clock and CPU (all threads) time of one planning rollout call, in ms."""
     torch.manual_seed(0)
     model = build_predictor(config).to(device).eval()
     b = 1 if shared_history else candidates
     history = (torch.randn(b, 3, 4, 128, device=device), torch.randn(b, 3, 4, device=device),
                torch.randn(b, 2, 10, device=device))
     actions = torch.randn(candidates, horizon, 10, device=device)
-    times = []
+    wall, cpu = [], []
     with torch.inference_mode():
         for i in range(repeats + 3):
             if device.type == "cuda":
                 torch.cuda.synchronize()
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             model.rollout(*history, actions)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             if i >= 3:  # the first calls warm up
-                times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+                wall.append(time.perf_counter() - start)
+                cpu.append(time.process_time() - cpu_start)
+    return 1000 * statistics.median(wall), 1000 * statistics.median(cpu)
 
 
-def _run_worker(name: str, batches: int, device: str) -> dict[str, Any]:
-    cmd = [sys.executable, __file__, "--worker", name, "--batches", str(batches), "--device", device]
+def gflop(config: WagConfig | CJepaConfig, candidates: int = 300, horizon: int = 5) -> tuple[float, float]:
+    """Counted GFLOP of one planning rollout call and of one training step (forward + backward) on 256."""
+    torch.manual_seed(0)
+    model = build_predictor(config)
+    history = (torch.randn(1, 3, 4, 128), torch.randn(1, 3, 4), torch.randn(1, 2, 10))
+    with torch.inference_mode(), FlopCounterMode(display=False) as rollout_count:
+        model.eval().rollout(*history, torch.randn(candidates, horizon, 10))
+    with FlopCounterMode(display=False) as train_count:
+        model.train()(_synthetic_batches(1, torch.device("cpu"))[0]).total.backward()
+    return rollout_count.get_total_flops() / 1e9, train_count.get_total_flops() / 1e9
+
+
+def _run_worker(name: str, batches: int, device: str, threads: int) -> dict[str, Any]:
+    cmd = [sys.executable, __file__, "--worker", name, "--batches", str(batches), "--device", device,
+           "--threads", str(threads)]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"benchmark worker {name} failed:\n{done.stderr[-2000:]}")
@@ -122,17 +145,20 @@ def main() -> int:
     parser.add_argument("--batches", type=int, default=10, help="training steps of 256 per 'epoch'")
     parser.add_argument("--repeats", type=int, default=30, help="rollout calls to take the median of")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch CPU threads")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     if args.worker:
         print(json.dumps(train_worker(args.worker, args.batches, device)))
         return 0
 
-    trained = {name: _run_worker(name, args.batches, args.device) for name in MODELS}
+    trained = {name: _run_worker(name, args.batches, args.device, args.threads) for name in MODELS}
     wag, cjepa = trained["wag"], trained["cjepa"]
     wide = trained[f"wag_w{PAPER_MLP_WIDTH}"]
     full_epoch_batches = DATASET_WINDOWS // BATCH
+    rollout_wall, rollout_cpu = rollout_timing(WagConfig(), device, args.repeats)
     result = {
         "device": args.device,
         "torch_threads": torch.get_num_threads(),
@@ -142,7 +168,8 @@ def main() -> int:
         "cjepa_epoch_s": cjepa["epoch_s"],
         "wag_peak_mib": wag["peak_mib"],
         "cjepa_peak_mib": cjepa["peak_mib"],
-        "rollout_ms": rollout_ms(WagConfig(), device, args.repeats),
+        "rollout_ms": rollout_wall,
+        "rollout_cpu_ms": rollout_cpu,
         "speedup": cjepa["epoch_s"] / wag["epoch_s"],
         "memory_ratio": cjepa["peak_mib"] / max(wag["peak_mib"], 1e-9),
         "wag_mlp_width": WagConfig().mlp_width,
@@ -152,7 +179,9 @@ def main() -> int:
         "rollout_ms_slide": rollout_ms(WagConfig(beyond_horizon="slide"), device, args.repeats),
         "rollout_ms_unshared_history": rollout_ms(WagConfig(), device, args.repeats, shared_history=False),
         "cjepa_rollout_ms": rollout_ms(CJepaConfig(), device, max(3, args.repeats // 10)),
+        "gflop_rollout_and_train_step": {name: gflop(cfg) for name, cfg in MODELS.items()},
         "step_ms": {name: r["step_ms"] for name, r in trained.items()},
+        "epoch_cpu_s": {name: r["epoch_cpu_s"] for name, r in trained.items()},
         "parameters": {name: r["parameters"] for name, r in trained.items()},
         "wag_est_full_epoch_s": wag["step_ms"] / 1000 * full_epoch_batches,
         "wag_est_30_epochs_min": wag["step_ms"] / 1000 * full_epoch_batches * 30 / 60,

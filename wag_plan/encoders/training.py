@@ -33,7 +33,7 @@ class TrainConfig:
     batch_size: int = 32
     lr: float = 2e-3
     warmup_steps: int = 50
-    lr_decay_steps: int = 20000     # lr halves every this many steps after warm-up (smooth)
+    lr_decay_steps: int = 3000      # lr halves every this many steps after warm-up (smooth): 2e-3 is unstable late
     grad_clip: float = 1.0
     decode_fraction: float = 0.25   # decoder cells reconstructed per step (random; the decoder is pixel-wise)
     val_every: int = 250
@@ -139,7 +139,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     t_start, cpu_start = time.monotonic(), time.process_time()
     deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
     target = steps if steps is not None else None
-    bar = tqdm(total=target, initial=step if target else 0, disable=not progress, desc=f"train {objective}",
+    bar = tqdm(total=target, initial=step, disable=not progress, desc=f"train {objective}",
                unit="step", dynamic_ncols=True)
     best_info: dict[str, Any] = {}
 

@@ -19,6 +19,7 @@ GraphKind = Literal["knn", "uniform-iid", "uniform-subset", "none"]
 MaskingKind = Literal["centrality", "temporal", "random", "none"]
 MaskScope = Literal["batch", "instance"]
 BeyondHorizon = Literal["memory", "slide"]
+AttentionKind = Literal["full", "causal"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
 MASKING_KINDS: tuple[str, ...] = ("centrality", "temporal", "random", "none")
@@ -69,10 +70,10 @@ class WagConfig:
     frameskip: int = 5
     history_len: int = 3  # T_h
     pred_len: int = 3  # T_p
-    graph: str = "knn"
+    graph: GraphKind = "knn"
     k_neighbours: int = 2  # K
-    masking: str = "centrality"
-    mask_scope: str = "batch"
+    masking: MaskingKind = "centrality"
+    mask_scope: MaskScope = "batch"
     mask_budget: int = 1  # M
     tgnn: bool = True
     memory_predictor: bool = True
@@ -81,7 +82,7 @@ class WagConfig:
     lambda_mask: float = 1.0
     lambda_futu: float = 1.0
     proprio_loss_weight: float = 1.0
-    beyond_horizon: str = "memory"
+    beyond_horizon: BeyondHorizon = "memory"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
@@ -143,7 +144,7 @@ class CJepaConfig:
     n_heads: int = 16
     mlp_width: int = PAPER_MLP_WIDTH
     dropout: float = 0.1
-    attention: str = "full"
+    attention: AttentionKind = "full"
     mask_budget: int = 1
     lambda_mask: float = 1.0
     lambda_futu: float = 1.0

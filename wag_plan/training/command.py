@@ -12,7 +12,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from wag_plan.model.config import ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS, CJepaConfig, WagConfig
+from wag_plan.model.config import (ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
+                                   CJepaConfig, WagConfig)
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
@@ -38,7 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--max-minutes", type=float, default=None,
-                   help="stop after this much wall time (the running epoch ends early and is validated)")
+                   help="stop after this much wall time: the running epoch ends early, is validated and "
+                        "checkpointed; --resume then goes on with the next epoch")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or per-epoch lines")
 
     t = p.add_argument_group("training (TrainConfig)")

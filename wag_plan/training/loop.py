@@ -214,9 +214,9 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     wrapped: nn.Module = model
     if ctx.active:
         # A KNN graph may leave the action token nobody's neighbour in a step, so its encoder can
-        # go without a gradient; DDP must then not wait for it.
-        wrapped = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                          find_unused_parameters=True)
+        # go without a gradient; DDP must then not wait for it. No device_ids: the batches are
+        # already on this process's device, so DDP has nothing to scatter.
+        wrapped = DistributedDataParallel(model, device_ids=None, find_unused_parameters=True)
     header = {"predictor_config": model_cfg.to_dict(), "train_config": cfg.to_dict(),
               "data": {"data_dir": str(options.data_dir), "encoder_hash": cache.encoder_hash,
                        "train_windows": len(train_windows), "val_windows": len(val_windows),
