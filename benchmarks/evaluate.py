@@ -11,19 +11,25 @@ iterations x 6 batched plans (3 seeds x 2 plans per episode).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
-import torch
+# Run as a script, this folder comes first on sys.path and its planners.py would shadow the package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
 
-from wag_plan.encoders import StateEncoder
-from wag_plan.evaluation.agents import LatentPlanningAgent
-from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig
-from wag_plan.evaluation.costs import LatentCost
-from wag_plan.evaluation.latent_model import EncoderPredictorModel
-from wag_plan.evaluation.planning import make_planner
-from wag_plan.evaluation.protocol import PlanRequest
-from wag_plan.model import CJepaConfig, NormStats, WagConfig, build_predictor
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from wag_plan.encoders import StateEncoder  # noqa: E402
+from wag_plan.evaluation.agents import LatentPlanningAgent  # noqa: E402
+from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig  # noqa: E402
+from wag_plan.evaluation.costs import LatentCost  # noqa: E402
+from wag_plan.evaluation.latent_model import EncoderPredictorModel  # noqa: E402
+from wag_plan.evaluation.planning import make_planner  # noqa: E402
+from wag_plan.evaluation.protocol import PlanRequest  # noqa: E402
+from wag_plan.model import CJepaConfig, NormStats, WagConfig, build_predictor  # noqa: E402
 
 
 def main() -> None:

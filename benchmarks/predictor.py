@@ -123,8 +123,10 @@ def gflop(config: WagConfig | CJepaConfig, candidates: int = 300, horizon: int =
     torch.manual_seed(0)
     model = build_predictor(config)
     history = (torch.randn(1, 3, 4, 128), torch.randn(1, 3, 4), torch.randn(1, 2, 10))
-    with torch.inference_mode(), FlopCounterMode(display=False) as rollout_count:
-        model.eval().rollout(*history, torch.randn(candidates, horizon, 10))
+    # Train mode under no_grad: the same arithmetic as eval, but no fused Transformer fast path,
+    # whose kernels the counter cannot see (dropout adds no matmuls).
+    with torch.no_grad(), FlopCounterMode(display=False) as rollout_count:
+        model.train().rollout(*history, torch.randn(candidates, horizon, 10))
     with FlopCounterMode(display=False) as train_count:
         model.train()(_synthetic_batches(1, torch.device("cpu"))[0]).total.backward()
     return rollout_count.get_total_flops() / 1e9, train_count.get_total_flops() / 1e9

@@ -45,7 +45,7 @@ def request_with_state(tmp_path_factory):
     return spy.requests[1]  # a full, real history
 
 
-def _agent(model, chunk=100_000, budget=PlannerConfig(num_samples=200, num_elites=20, iterations=8)):
+def _agent(model, chunk=None, budget=PlannerConfig(num_samples=200, num_elites=20, iterations=8)):
     return LatentPlanningAgent(model, lambda seed: make_planner("cem", budget, seed), LatentCost(), PROTOCOL,
                                RuntimeConfig(rollout_chunk=chunk))
 
@@ -61,16 +61,20 @@ def test_latent_cem_steers_the_model_to_the_goal(request_with_state):
     err = np.linalg.norm(predicted_end - req.goal_state[:, :2], axis=1)
     start_err = np.linalg.norm(req.history_state[:, -1, :2] - req.goal_state[:, :2], axis=1)
     assert np.all(err < np.maximum(10.0, 0.2 * start_err))
-    # One batched rollout call scores all episodes' candidates at once.
-    assert max(model.rollout_calls) == req.n * 200
+    # On CPU the default scores each problem's 200 candidates in one call, its history shared
+    # (the planner also scores its returned mean, N = 1).
+    assert set(model.rollout_calls) <= {1, 200} and 200 in model.rollout_calls
 
 
 def test_chunked_rollouts_give_the_same_plan(request_with_state):
-    small, big = KinematicStubModel(), KinematicStubModel()
+    small, big, per_problem = KinematicStubModel(), KinematicStubModel(), KinematicStubModel()
     a = _agent(small, chunk=7).plan(request_with_state, 1)
     b = _agent(big, chunk=100_000).plan(request_with_state, 1)
+    c = _agent(per_problem, chunk=None).plan(request_with_state, 1)
     np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_allclose(a, c, atol=1e-6)
     assert max(small.rollout_calls) == 7
+    assert max(big.rollout_calls) == request_with_state.n * 200  # all episodes' candidates in one call
 
 
 def test_latent_cost_is_last_step_mse():

@@ -53,14 +53,15 @@ def test_rollout_shapes_and_the_given_action_tokens(index: int) -> None:
     slots, proprio, actions, candidates = _history(7, horizon=5)
     with torch.inference_mode():
         out = model.rollout(slots, proprio, actions, candidates)
+        tokens = model.rollout_tokens(out)
         proprio_tokens = model.tokenizer.proprio_encoder(out.proprio)
         action_tokens = model.tokenizer.action_encoder(candidates[:, 1:])
     assert out.slots.shape == (7, 5, 4, DIM) and out.proprio.shape == (7, 5, 4)
-    assert out.tokens.shape == (7, 5, 6, DIM)
-    torch.testing.assert_close(out.tokens[:, :, :4], out.slots)
-    torch.testing.assert_close(out.tokens[:, :, proprio_index(4)], proprio_tokens)
+    assert tokens.shape == (7, 5, 6, DIM)
+    torch.testing.assert_close(tokens[:, :, :4], out.slots)
+    torch.testing.assert_close(tokens[:, :, proprio_index(4)], proprio_tokens)
     # Predicted frame k carries candidate block k + 1 as its action token: given, never predicted.
-    torch.testing.assert_close(out.tokens[:, :-1, action_index(4)], action_tokens)
+    torch.testing.assert_close(tokens[:, :-1, action_index(4)], action_tokens)
 
 
 @pytest.mark.parametrize("index", range(2), ids=["wag", "wag-slide"])

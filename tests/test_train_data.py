@@ -15,7 +15,8 @@ import pytest
 
 from wag_plan.data.windows import action_blocks, frame_rows
 from wag_plan.model.normalization import NormStats
-from wag_plan.training.data import SplitWindows, read_slot_cache_meta, resolve_slot_cache
+from wag_plan.encoders.slot_cache import dataset_fingerprint
+from wag_plan.training.data import SplitWindows, open_slot_cache, resolve_slots_hash
 
 FAKE_HASH = "fakeenc0123"
 
@@ -51,7 +52,8 @@ def _slots(state: np.ndarray, projection: np.ndarray, rng: np.random.Generator) 
 
 def make_fake_dataset(root: Path, train_episodes: int = 6, val_episodes: int = 2, length: int = 60,
                       slot_dim: int = 128, seed: int = 0, encoder_hash: str = FAKE_HASH) -> Path:
-    """A complete dataset directory with one slot cache, exactly as docs/FORMATS.md lays it out."""
+    """A complete dataset directory with one slot cache, as docs/FORMATS.md lays it out
+    (plus the cache meta's dataset fingerprint that ``wag-plan encode`` writes and checks)."""
     rng = np.random.default_rng(seed)
     projection = rng.normal(size=(4, 6, slot_dim)) * 1.5
     splits = {}
@@ -78,12 +80,14 @@ def make_fake_dataset(root: Path, train_episodes: int = 6, val_episodes: int = 2
                      "action_rel_std": arrays["action_rel"].std(0).tolist(),
                      "proprio_mean": arrays["proprio"].mean(0).tolist(),
                      "proprio_std": arrays["proprio"].std(0).tolist()}
-    (root / "slots" / encoder_hash / "meta.json").write_text(json.dumps(
-        {"encoder_hash": encoder_hash, "encoder_kind": "fake", "n_slots": 4, "slot_dim": slot_dim,
-         "dtype": "float16"}))
+    # meta.json files last: the dataset's, then the cache's, which records the dataset's fingerprint.
     (root / "meta.json").write_text(json.dumps(
         {"format_version": 1, "render_size": 64, "env": {}, "policy": {"name": "fake", "noise": 0.3},
          "seed": seed, "wag_plan_version": "test", "splits": splits, "stats": stats}))
+    (root / "slots" / encoder_hash / "meta.json").write_text(json.dumps(
+        {"format_version": 1, "encoder_hash": encoder_hash, "encoder_kind": "fake", "n_slots": 4,
+         "slot_dim": slot_dim, "dtype": "float16", "dataset_fingerprint": dataset_fingerprint(root),
+         "rows": {split: info["steps"] for split, info in splits.items()}}))
     return root
 
 
@@ -91,8 +95,8 @@ def test_windows_read_the_rows_of_their_frames(tmp_path: Path) -> None:
     root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=1, length=40)
     meta = json.loads((root / "meta.json").read_text())
     stats = NormStats.from_dataset_meta(meta, frameskip=5)
-    cache = read_slot_cache_meta(resolve_slot_cache(root, "auto"), 4, 128)
-    windows = SplitWindows(root, cache, "train", n_frames=6, frameskip=5, stats=stats)
+    slots = open_slot_cache(root, resolve_slots_hash(root, "auto"), 4, 128)
+    windows = SplitWindows(root, "train", slots["train"], n_frames=6, frameskip=5, stats=stats)
     assert len(windows) == 2 * (40 - 25)  # a window spans 26 rows and never crosses an episode end
     batch = windows.batch(np.array([0, 16]))
     starts = windows.starts[[0, 16]]
@@ -108,13 +112,14 @@ def test_windows_read_the_rows_of_their_frames(tmp_path: Path) -> None:
 
 def test_slot_cache_resolution_and_checks(tmp_path: Path) -> None:
     root = make_fake_dataset(tmp_path / "data", train_episodes=1, val_episodes=1, length=30)
-    assert resolve_slot_cache(root, FAKE_HASH).name == FAKE_HASH
-    with pytest.raises(FileNotFoundError, match="no complete slot cache"):
-        resolve_slot_cache(root, "otherhash")
+    assert resolve_slots_hash(root, "auto") == FAKE_HASH
+    assert open_slot_cache(root, FAKE_HASH, 4, 128)["val"].shape == (30, 4, 128)
+    with pytest.raises(ValueError, match="no complete slot cache for encoder otherhash"):
+        open_slot_cache(root, "otherhash", 4, 128)
     with pytest.raises(ValueError, match="n_slots, slot_dim"):
-        read_slot_cache_meta(root / "slots" / FAKE_HASH, 4, 64)
+        open_slot_cache(root, FAKE_HASH, 4, 64)
     second = root / "slots" / "secondhash"
     second.mkdir()
     (second / "meta.json").write_text(json.dumps({"encoder_hash": "secondhash"}))
     with pytest.raises(ValueError, match="exactly one complete slot cache"):
-        resolve_slot_cache(root, "auto")
+        resolve_slots_hash(root, "auto")

@@ -16,7 +16,7 @@ from wag_plan.model import WagConfig, load_predictor
 from wag_plan.model.checkpoint import build_predictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import SplitWindows, read_slot_cache_meta, resolve_slot_cache
+from wag_plan.training.data import SplitWindows, open_slot_cache
 from wag_plan.training.distributed import Distributed
 from wag_plan.training.loop import TrainOptions, evaluate, train
 
@@ -50,8 +50,7 @@ def test_a_tiny_run_lowers_the_validation_loss(data_dir: Path, tmp_path: Path) -
     torch.manual_seed(0)
     fresh = build_predictor(TINY)
     stats = NormStats.from_dataset_meta(json.loads((data_dir / "meta.json").read_text()), 5)
-    val = SplitWindows(data_dir, read_slot_cache_meta(resolve_slot_cache(data_dir, "auto"), 4, 128), "val", 6, 5,
-                       stats)
+    val = SplitWindows(data_dir, "val", open_slot_cache(data_dir, FAKE_HASH, 4, 128)["val"], 6, 5, stats)
     before = evaluate(fresh, val, 32, Distributed(0, 1, torch.device("cpu")), seed=0)[0]
     assert summary.best_val_loss < 0.7 * before
     assert summary.history[-1]["val_loss"] < summary.history[0]["val_loss"]

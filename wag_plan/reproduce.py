@@ -34,20 +34,33 @@ class ReproduceConfig:
 
     seed: int = 0
     workers: int = 2
+    episodes: int = 1000
+    val_episodes: int = 150
+    episode_steps: int = 200
     encoder_kind: str = "supervised"
     encoder_minutes: float = 40.0
     predictor: str = "wag"
     predictor_epochs: int = 30
+    predictor_batch_size: int = 256
     predictor_minutes: float = 35.0
     eval_seeds: tuple[int, ...] = (0, 1, 2)
+    eval_episodes: int = 50
+    # None keeps the protocol's CEM budget (300 / 30 / 30); smaller values are for quick tests.
+    eval_samples: int | None = None
+    eval_iterations: int | None = None
     device: str = "auto"
+
+
+class StageFailed(RuntimeError):
+    """A stage's command exited non-zero; its own output says why."""
 
 
 @dataclass(frozen=True)
 class Stage:
     name: str
     argv: list[str]
-    resume_flag: str | None  # flag that makes the command continue an interrupted run
+    resume_flag: str | None = None  # flag that makes the command continue an interrupted run
+    resume_marker: Path | None = None  # the file or folder an interrupted run leaves to resume from
 
 
 class StageLog:
@@ -82,14 +95,22 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
     p = _paths(out)
     ckpt = p["checkpoint"]
     seeds = [str(s) for s in cfg.eval_seeds]
+    budget: list[str] = []
+    if cfg.eval_samples is not None:
+        budget += ["--samples", str(cfg.eval_samples), "--elites", str(max(1, cfg.eval_samples // 10))]
+    if cfg.eval_iterations is not None:
+        budget += ["--iterations", str(cfg.eval_iterations)]
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
-                          "--seed", str(cfg.seed)], "--resume"),
+                          "--seed", str(cfg.seed), "--episodes", str(cfg.episodes),
+                          "--val-episodes", str(cfg.val_episodes), "--episode-steps", str(cfg.episode_steps),
+                          "--no-progress"], "--resume", p["data"] / ".partial"),
         Stage("data-stats", ["data-stats", str(p["data"]), "--json", str(p["data_stats"]),
                              "--preview", str(out / "data_preview.png")], None),
         Stage("train-encoder", ["train-encoder", "--data", str(p["data"]), "--out", str(p["encoder"]),
                                 "--kind", cfg.encoder_kind, "--minutes", str(cfg.encoder_minutes),
-                                "--device", cfg.device, "--seed", str(cfg.seed)], "--resume"),
+                                "--device", cfg.device, "--seed", str(cfg.seed)],
+              "--resume", p["encoder"].with_name(p["encoder"].name + ".state.pt")),
         Stage("encoder-report", ["encoder-report", "--checkpoint", str(p["encoder"]), "--data", str(p["data"]),
                                  "--json", str(p["encoder_report"]), "--png", str(out / "encoder_report.png")],
               None),
@@ -97,18 +118,21 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                          "--device", cfg.device], None),
         Stage("train", ["train", "--data", str(p["data"]), "--predictor", cfg.predictor,
                         "--out", str(p["predictor_run"]), "--epochs", str(cfg.predictor_epochs),
+                        "--batch-size", str(cfg.predictor_batch_size),
                         "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
-                        "--seed", str(cfg.seed), "--no-progress"], "--resume"),
+                        "--seed", str(cfg.seed), "--no-progress"], "--resume", p["predictor_run"] / "last.pt"),
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None),
         Stage("evaluate", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
-                           "--out", str(p["eval"]), "--device", cfg.device], None),
+                           "--episodes", str(cfg.eval_episodes), "--out", str(p["eval"]), "--device", cfg.device,
+                           "--no-progress", *budget], None),
     ]
 
 
 def _run_stage(stage: Stage, log: StageLog) -> None:
     argv = list(stage.argv)
-    if log.status(stage.name) == "started" and stage.resume_flag:
+    if log.status(stage.name) == "started" and stage.resume_flag and stage.resume_marker is not None \
+            and stage.resume_marker.exists():
         argv.append(stage.resume_flag)
     log.record(stage.name, status="started", argv=["wag-plan", *argv])
     print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
@@ -116,7 +140,7 @@ def _run_stage(stage: Stage, log: StageLog) -> None:
     # A subprocess per stage: each command owns its process (threads, progress bars, memory).
     result = subprocess.run([sys.executable, "-m", "wag_plan", *argv])
     if result.returncode != 0:
-        raise RuntimeError(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
+        raise StageFailed(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
                            "with the same arguments to resume")
     log.record(stage.name, status="finished", wall_s=round(time.time() - start, 1))
 
@@ -169,7 +193,7 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
                     "stats": _read_json(p["data_stats"])},
         "encoder": {"kind": cfg.encoder_kind, "metrics": _read_json(p["encoder_report"])},
         "predictor": {"kind": cfg.predictor, "training_log": train_log},
-        "evaluate": {k: v for k, v in results.items() if k != "episodes"},
+        "evaluate": {k: v for k, v in results.items() if k not in ("episodes", "records")},
     }
     path = p["checkpoint"] / "provenance.json"
     write_json_atomic(path, provenance)
@@ -204,20 +228,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder; rerun the same command to resume")
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--workers", type=int, default=defaults.workers)
+    p.add_argument("--episodes", type=int, default=defaults.episodes, help="training episodes to collect")
+    p.add_argument("--val-episodes", type=int, default=defaults.val_episodes)
+    p.add_argument("--episode-steps", type=int, default=defaults.episode_steps)
     p.add_argument("--encoder-kind", choices=("supervised", "unsupervised", "state"), default=defaults.encoder_kind)
     p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
     p.add_argument("--predictor", choices=("wag", "cjepa"), default=defaults.predictor)
     p.add_argument("--predictor-epochs", type=int, default=defaults.predictor_epochs)
+    p.add_argument("--predictor-batch-size", type=int, default=defaults.predictor_batch_size)
     p.add_argument("--predictor-minutes", type=float, default=defaults.predictor_minutes)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
+    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
+    p.add_argument("--eval-samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
+    p.add_argument("--eval-iterations", type=int, default=None, help="CEM iterations (default: the protocol's 30)")
     p.add_argument("--device", default=defaults.device)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    cfg = ReproduceConfig(seed=args.seed, workers=args.workers, encoder_kind=args.encoder_kind,
+    cfg = ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
+                          val_episodes=args.val_episodes, episode_steps=args.episode_steps,
+                          encoder_kind=args.encoder_kind,
                           encoder_minutes=args.encoder_minutes, predictor=args.predictor,
-                          predictor_epochs=args.predictor_epochs, predictor_minutes=args.predictor_minutes,
-                          eval_seeds=tuple(args.eval_seeds), device=args.device)
-    run(cfg, args.out, ["wag-plan", *sys.argv[1:]])
+                          predictor_epochs=args.predictor_epochs,
+                          predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
+                          eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
+                          eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
+                          device=args.device)
+    try:
+        run(cfg, args.out, ["wag-plan", *sys.argv[1:]])
+    except StageFailed as err:
+        print(f"wag-plan reproduce: {err}", file=sys.stderr)
+        return 1
     return 0

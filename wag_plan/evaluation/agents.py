@@ -17,6 +17,8 @@ from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
 
+GPU_ROLLOUT_CHUNK = 16_384
+
 PlannerFactory = Callable[[int], Any]
 """seed -> a fresh ``planners`` optimiser."""
 
@@ -74,10 +76,9 @@ class RandomAgent:
 class LatentPlanningAgent:
     """CEM (or another ``planners`` optimiser) in the latent space of a world model.
 
-    Per plan: encode the observed history and the goal once, then score every
-    candidate of every episode in chunked batched rollouts (50 episodes x 300
-    samples = 15,000 candidates per CEM iteration) with the cost of the LAST
-    predicted step.
+    Per plan: encode the observed history and the goal once, then score all
+    episodes' candidates (50 episodes x 300 samples = 15,000 per CEM iteration)
+    in one cost call per iteration, with the cost of the LAST predicted step.
     """
 
     privileged = False
@@ -99,6 +100,7 @@ class LatentPlanningAgent:
         self.seed = int(seed)
 
     def _encode(self, request: PlanRequest) -> tuple[LatentState, Tensor, LatentState]:
+        """History latents (n, T_h, ...), z-scored history actions (n, T_h - 1, 2 f), goal latents (n, ...)."""
         th = self.model.history_len
         hist_state = request.history_state[:, -th:] if self.observes_state else None
         goal_state = request.goal_state[:, None] if self.observes_state else None
@@ -107,22 +109,49 @@ class LatentPlanningAgent:
         hist_actions = self.model.normalize_actions(request.history_actions[:, -(th - 1):])
         return history, hist_actions, goal.take_time(0)
 
-    def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState) -> Callable[[Tensor], Tensor]:
-        """The batched cost ``actions (P, N, H, A) -> (P, N)`` for the ``planners`` package."""
+    def _chunk(self) -> int | None:
+        """Candidates per rollout call, or None for one call per problem (shared history)."""
         chunk = self.runtime.rollout_chunk
+        if chunk is None:
+            return GPU_ROLLOUT_CHUNK if self.model.device.type == "cuda" else None
+        if chunk < 1:
+            raise ValueError(f"rollout_chunk must be >= 1 or None, got {chunk}")
+        return int(chunk)
+
+    def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState) -> Callable[[Tensor], Tensor]:
+        """The batched cost ``actions (P, N, H, A) -> (P, N)`` for the ``planners`` package.
+
+        The planner hands over every candidate of every problem in one call per
+        iteration; inside, the predictor runs either once per problem with that
+        problem's history shared by its N candidates (CPU default), or in chunks of
+        ``rollout_chunk`` candidates that may span problems.
+        """
+        chunk = self._chunk()
+
+        def per_problem(flat: Tensor, p: int, n: int) -> Tensor:
+            out = []
+            for i in range(p):
+                hist = LatentState(history.slots[i:i + 1], history.proprio[i:i + 1])
+                pred = self.model.rollout(hist, hist_actions[i:i + 1], flat[i * n:(i + 1) * n])
+                target = LatentState(goal.slots[i:i + 1], goal.proprio[i:i + 1])  # broadcasts over n
+                out.append(self.cost(pred.take_time(-1), target))
+            return torch.cat(out)
+
+        def chunked(flat: Tensor, p: int, n: int, size: int) -> Tensor:
+            out = []
+            for r0 in range(0, p * n, size):
+                r1 = min(r0 + size, p * n)
+                problem = torch.arange(r0, r1, device=flat.device) // n
+                hist = LatentState(history.slots[problem], history.proprio[problem])
+                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1])
+                out.append(self.cost(pred.take_time(-1), LatentState(goal.slots[problem], goal.proprio[problem])))
+            return torch.cat(out)
 
         def cost(actions: Tensor) -> Tensor:
             p, n, h, a = actions.shape
             flat = actions.reshape(p * n, h, a).to(self.model.device, torch.float32)
-            out = []
-            for r0 in range(0, p * n, chunk):
-                r1 = min(r0 + chunk, p * n)
-                problem = torch.arange(r0, r1, device=flat.device) // n
-                hist = LatentState(history.slots[problem], history.proprio[problem])
-                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1])
-                last = pred.take_time(-1)
-                out.append(self.cost(last, LatentState(goal.slots[problem], goal.proprio[problem])))
-            return torch.cat(out).reshape(p, n).to(actions.device)
+            costs = per_problem(flat, p, n) if chunk is None else chunked(flat, p, n, chunk)
+            return costs.reshape(p, n).to(actions.device)
 
         return cost
 

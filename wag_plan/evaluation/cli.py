@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video-episodes", type=int, default=4)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     p.add_argument("--workers", type=int, default=2, help="processes for the oracle's simulator rollouts")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own setting)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, where the small per-problem rollouts "
+                        "run fastest single-threaded on a shared machine; torch's own on CUDA)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_evaluate)
 

@@ -113,11 +113,15 @@ class RuntimeConfig:
     """How, not what: never changes a result."""
 
     device: str = "cpu"
-    rollout_chunk: int = 5_000  # candidates per predictor call (bounds memory; speed barely changes)
+    # Candidates per predictor call. None = auto: on CPU one call per problem, its history shared
+    # by its candidates (measured 2x faster than one 15,000-candidate call: the working set stays
+    # in cache); on CUDA 16,384 candidates per call.
+    rollout_chunk: int | None = None
     encode_chunk: int = 512  # frames per encoder call
     workers: int = 1  # processes for the oracle's simulator rollouts
-    # torch intra-op threads while evaluating (None: leave torch's setting). On a busy machine
-    # 1 thread is far faster for the small per-plan ops than 2 contended ones.
+    # torch intra-op threads while evaluating. None = auto: 1 on CPU (the per-problem rollouts
+    # are small ops; on a shared 2-core machine 2 contended threads ran them 10x slower), torch's
+    # own setting on CUDA.
     threads: int | None = None
 
 

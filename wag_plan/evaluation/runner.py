@@ -139,8 +139,11 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
         raise ValueError(f"--episodes {protocol.episodes_per_seed} is more than the {n_rows} start rows "
                          f"(with a goal {protocol.goal_offset} steps ahead) of {bundle_path}")
     old_threads = torch.get_num_threads()
-    if opts.runtime.threads:
-        torch.set_num_threads(int(opts.runtime.threads))
+    threads = opts.runtime.threads
+    if threads is None and resolve_device(opts.runtime.device).type == "cpu":
+        threads = 1
+    if threads:
+        torch.set_num_threads(int(threads))
     try:
         with torch.inference_mode():
             return _evaluate(opts, bundle, bundle_path, t0, log)

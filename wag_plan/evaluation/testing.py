@@ -68,10 +68,10 @@ class KinematicStubModel:
         rel = (candidates * self.std + self.mean).reshape(b, h, self.frameskip, 2)
         # Relative actions of 1.0 move the target 100 px, i.e. one latent unit.
         moves = rel.sum(dim=2).cumsum(dim=1)  # (B, H, 2) latent units
-        last = history.slots[:, -1]
+        last = history.slots[:, -1].expand(b, -1, -1)  # a batch-1 history is shared by all candidates
         slots = last[:, None].repeat(1, h, 1, 1)
         slots[:, :, 3, :2] = last[:, None, 3, :2] + moves
-        proprio = history.proprio[:, -1:].repeat(1, h, 1).clone()
+        proprio = history.proprio[:, -1:].expand(b, -1, -1).repeat(1, h, 1)
         proprio[..., :2] = proprio[..., :2] + moves
         return LatentState(slots, proprio)
 

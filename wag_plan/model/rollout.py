@@ -34,14 +34,13 @@ class Rollout:
 
     slots:   (batch, horizon, n_slots, dim) predicted slot latents (slot space)
     proprio: (batch, horizon, 4) predicted proprio, z-scored
-    tokens:  (batch, horizon, n_tokens, dim) the full token tensor of the predicted
-             frames; frame k's action token embeds candidate block k + 1, the last
-             frame's embeds the zero (dataset-mean) block, as no block follows it.
+    candidate_actions: (batch, horizon, 10) the z-scored blocks the rollout was given
+    The full token tensor, when needed: ``predictor.rollout_tokens(rollout)``.
     """
 
     slots: Tensor
     proprio: Tensor
-    tokens: Tensor
+    candidate_actions: Tensor
 
 
 @dataclass(frozen=True)
@@ -189,7 +188,15 @@ class LatentPredictor(nn.Module):
                 slots = torch.cat([slots.expand(batch, -1, -1, -1), chunk_slots], dim=1)[:, -history_len:]
                 proprio = torch.cat([proprio.expand(batch, -1, -1), chunk_proprio], dim=1)[:, -history_len:]
                 actions = torch.cat([actions.expand(batch, -1, -1), next_actions], dim=1)[:, -(history_len - 1):]
-        out_slots = torch.cat(predicted_slots, dim=1)
-        out_proprio = torch.cat(predicted_proprio, dim=1)
-        following = torch.cat([candidate_actions[:, 1:], torch.zeros_like(candidate_actions[:, :1])], dim=1)
-        return Rollout(out_slots, out_proprio, self.tokenizer(out_slots, out_proprio, following))
+        return Rollout(torch.cat(predicted_slots, dim=1), torch.cat(predicted_proprio, dim=1), candidate_actions)
+
+    def rollout_tokens(self, rollout: Rollout) -> Tensor:
+        """The full token tensor of the predicted frames, (batch, horizon, n_tokens, dim).
+
+        Frame k's action token embeds candidate block k + 1 (the block taken from it); the
+        last frame's embeds the zero (dataset-mean) block, as no block follows it. Kept out
+        of ``rollout`` so that planning does not pay for it.
+        """
+        blocks = rollout.candidate_actions
+        following = torch.cat([blocks[:, 1:], torch.zeros_like(blocks[:, :1])], dim=1)
+        return self.tokenizer(rollout.slots, rollout.proprio, following)

@@ -8,7 +8,6 @@ whole cache into memory.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ import numpy as np
 import torch
 
 from wag_plan.data.windows import action_blocks, frame_rows, window_starts
+from wag_plan.encoders.slot_cache import load_slot_cache
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
 
@@ -38,64 +38,49 @@ def read_dataset_meta(data_dir: Path) -> dict[str, Any]:
     return _read_json(data_dir / "meta.json", "dataset meta.json")
 
 
-def resolve_slot_cache(data_dir: Path, slots_hash: str) -> Path:
-    """DIR/slots/<hash>; with "auto" the single complete cache there."""
-    root = data_dir / "slots"
+def resolve_slots_hash(data_dir: Path, slots_hash: str) -> str:
+    """The encoder hash to read: ``slots_hash`` itself, or with "auto" the single complete cache."""
     if slots_hash != AUTO_HASH:
-        cache = root / slots_hash
-        if not (cache / "meta.json").is_file():
-            available = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-            raise FileNotFoundError(f"no complete slot cache {cache} (available: {available})")
-        return cache
-    complete = sorted(p for p in root.iterdir() if (p / "meta.json").is_file()) if root.is_dir() else []
+        return slots_hash
+    root = data_dir / "slots"
+    complete = sorted(p.name for p in root.iterdir() if (p / "meta.json").is_file()) if root.is_dir() else []
     if len(complete) != 1:
-        names = [p.name for p in complete]
-        raise ValueError(f"--slots-hash auto needs exactly one complete slot cache under {root}, found {names}; "
+        raise ValueError(f"--slots-hash auto needs exactly one complete slot cache under {root}, found {complete}; "
                          "name one with --slots-hash")
     return complete[0]
 
 
-@dataclass(frozen=True)
-class SlotCacheInfo:
-    path: Path
-    encoder_hash: str
-    n_slots: int
-    slot_dim: int
-
-
-def read_slot_cache_meta(cache: Path, n_slots: int, slot_dim: int) -> SlotCacheInfo:
-    """Check the cache's meta against its folder name and the model's slot shape."""
-    meta = _read_json(cache / "meta.json", "slot cache meta.json")
-    encoder_hash = str(meta.get("encoder_hash"))
-    if encoder_hash != cache.name:
-        raise ValueError(f"{cache}: meta.json encoder_hash {encoder_hash!r} does not match its folder name")
-    got = (meta.get("n_slots"), meta.get("slot_dim"))
-    if got != (n_slots, slot_dim):
-        raise ValueError(f"{cache}: slots are (n_slots, slot_dim) = {got}, the model expects {(n_slots, slot_dim)}")
-    return SlotCacheInfo(cache, encoder_hash, n_slots, slot_dim)
+def open_slot_cache(data_dir: Path, encoder_hash: str, n_slots: int, slot_dim: int) -> dict[str, np.ndarray]:
+    """Memory-mapped slots per split, checked by the encoder stage's own loader (encoder hash,
+    dataset fingerprint, row counts, dtype) and against the model's slot shape."""
+    slots = load_slot_cache(data_dir, encoder_hash)
+    for split, array in slots.items():
+        if array.shape[1:] != (n_slots, slot_dim):
+            raise ValueError(f"slot cache {encoder_hash} ({split}) holds (n_slots, slot_dim) = {array.shape[1:]}, "
+                             f"the model expects {(n_slots, slot_dim)}")
+    return slots
 
 
 class SplitWindows:
     """All windows of one split, and batches of them as tensors.
 
+    slots: the split's (N, n_slots, dim) memory-mapped slots. A window is
     n_frames = T_h + T_p frames at ``frameskip``; proprio and action blocks are
     z-scored with ``stats``.
     """
 
-    def __init__(self, data_dir: Path, cache: SlotCacheInfo, split: str, n_frames: int, frameskip: int,
+    def __init__(self, data_dir: Path, split: str, slots: np.ndarray, n_frames: int, frameskip: int,
                  stats: NormStats) -> None:
         folder = data_dir / split
-        self.slots = np.load(cache.path / split / "slots.npy", mmap_mode="r")
+        self.slots = slots
         self.proprio = np.load(folder / "proprio.npy", mmap_mode="r")
         self.action_rel = np.load(folder / "action_rel.npy", mmap_mode="r")
         episode_ends = np.load(folder / "episode_ends.npy")
         rows = self.proprio.shape[0]
-        expected = {"slots.npy": (rows, cache.n_slots, cache.slot_dim), "action_rel.npy": (rows, 2)}
-        for name, array in (("slots.npy", self.slots), ("action_rel.npy", self.action_rel)):
-            if array.shape != expected[name]:
-                raise ValueError(f"{split}/{name}: expected shape {expected[name]}, got {array.shape}")
-        if self.proprio.ndim != 2 or self.proprio.shape[1] != 4:
-            raise ValueError(f"{split}/proprio.npy: expected shape (N, 4), got {self.proprio.shape}")
+        for name, array, expected in (("slots", self.slots, (rows, *slots.shape[1:])), ("proprio.npy", self.proprio,
+                                      (rows, 4)), ("action_rel.npy", self.action_rel, (rows, 2))):
+            if array.shape != expected:
+                raise ValueError(f"{split}/{name}: expected shape {expected}, got {array.shape}")
         if len(episode_ends) == 0 or int(episode_ends[-1]) != rows:
             raise ValueError(f"{split}/episode_ends.npy must end at the row count {rows}")
         self.split = split

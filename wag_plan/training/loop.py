@@ -28,7 +28,7 @@ from wag_plan.model.config import PredictorConfig
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import SplitWindows, read_dataset_meta, read_slot_cache_meta, resolve_slot_cache
+from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -180,11 +180,11 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
                          f"{ctx.world_size} processes")
     meta = read_dataset_meta(options.data_dir)
     stats = NormStats.from_dataset_meta(meta, model_cfg.frameskip)
-    cache = read_slot_cache_meta(resolve_slot_cache(options.data_dir, options.slots_hash),
-                                 model_cfg.n_slots, model_cfg.slot_dim)
+    encoder_hash = resolve_slots_hash(options.data_dir, options.slots_hash)
+    slots = open_slot_cache(options.data_dir, encoder_hash, model_cfg.n_slots, model_cfg.slot_dim)
     n_frames = model_cfg.history_len + model_cfg.pred_len
-    train_windows = SplitWindows(options.data_dir, cache, "train", n_frames, model_cfg.frameskip, stats)
-    val_windows = SplitWindows(options.data_dir, cache, "val", n_frames, model_cfg.frameskip, stats)
+    train_windows = SplitWindows(options.data_dir, "train", slots["train"], n_frames, model_cfg.frameskip, stats)
+    val_windows = SplitWindows(options.data_dir, "val", slots["val"], n_frames, model_cfg.frameskip, stats)
     if len(train_windows) < cfg.batch_size:
         raise ValueError(f"the train split has {len(train_windows)} windows of {n_frames} frames, fewer than "
                          f"one batch of {cfg.batch_size}; lower --batch-size")
@@ -200,7 +200,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if options.resume:
         checkpoint = load_torch_checked(last_path, PREDICTOR_KIND)
-        _check_resumable(last_path, checkpoint, options, cache.encoder_hash)
+        _check_resumable(last_path, checkpoint, options, encoder_hash)
         model.load_state_dict(checkpoint["state_dict"])
         training = checkpoint["training"]
         optimizer.load_state_dict(training["optimizer"])
@@ -218,7 +218,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
         # already on this process's device, so DDP has nothing to scatter.
         wrapped = DistributedDataParallel(model, device_ids=None, find_unused_parameters=True)
     header = {"predictor_config": model_cfg.to_dict(), "train_config": cfg.to_dict(),
-              "data": {"data_dir": str(options.data_dir), "encoder_hash": cache.encoder_hash,
+              "data": {"data_dir": str(options.data_dir), "encoder_hash": encoder_hash,
                        "train_windows": len(train_windows), "val_windows": len(val_windows),
                        "world_size": ctx.world_size},
               "epoch_definition": "one pass over all full global batches of the train split's windows"}
@@ -240,10 +240,10 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
         if ctx.is_main:
             out_dir.mkdir(parents=True, exist_ok=True)
             if improved:
-                save_torch_atomic(best_path, checkpoint_dict(model, stats, cache.encoder_hash, epoch, val_losses[0]))
+                save_torch_atomic(best_path, checkpoint_dict(model, stats, encoder_hash, epoch, val_losses[0]))
             training = {"optimizer": optimizer.state_dict(), "train_config": cfg.identity(), "history": history,
                         "best_val_loss": best_val, "best_epoch": best_epoch}
-            save_torch_atomic(last_path, checkpoint_dict(model, stats, cache.encoder_hash, epoch, val_losses[0],
+            save_torch_atomic(last_path, checkpoint_dict(model, stats, encoder_hash, epoch, val_losses[0],
                                                          training))
             write_logs(out_dir, history, {**header, "best_epoch": best_epoch, "best_val_loss": best_val})
             if options.progress:

@@ -1,0 +1,42 @@
+"""`wag-plan reproduce` end to end on a tiny budget: every stage runs, resume skips finished ones."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+TINY = ["--episodes", "3", "--val-episodes", "2", "--episode-steps", "60", "--encoder-kind", "state",
+        "--predictor-epochs", "1", "--predictor-batch-size", "16", "--eval-seeds", "0", "--eval-episodes", "2",
+        "--eval-samples", "20", "--eval-iterations", "2", "--device", "cpu", "--workers", "1"]
+
+
+def _reproduce(out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "wag_plan", "reproduce", "--out", str(out), *TINY],
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    first = _reproduce(out)
+    assert first.returncode == 0, first.stderr[-3000:]
+
+    ckpt = out / "checkpoint"
+    assert {p.name for p in ckpt.iterdir()} >= {"encoder.pt", "wag.pt", "episodes.npz", "provenance.json"}
+    provenance = json.loads((ckpt / "provenance.json").read_text())
+    assert provenance["command"][:2] == ["wag-plan", "reproduce"]
+    assert set(provenance["stages"]) >= {"collect", "train-encoder", "encode", "train", "evaluate"}
+    assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
+    assert provenance["dataset"]["stats"]["episodes"] == 5
+    assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
+    assert provenance["versions"]["torch"] == torch.__version__
+    # The shipped files load with weights_only=True.
+    torch.load(ckpt / "wag.pt", weights_only=True)
+
+    # A second run finds every stage done and re-runs none of them.
+    second = _reproduce(out)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert second.stdout.count("done earlier, skipped") == 8
