@@ -1,0 +1,103 @@
+"""Sub-commands ``collect``, ``data-stats``, ``expert-eval`` and ``import-zarr``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from wag_plan.atomic_io import write_json_atomic
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from wag_plan.data.collect import CollectConfig, collect
+
+    cfg = CollectConfig(episodes=args.episodes, val_episodes=args.val_episodes, episode_steps=args.episode_steps,
+                        render_size=args.render_size, seed=args.seed, chunk_episodes=args.chunk_episodes)
+    start = time.time()
+    meta = collect(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
+    assert meta is not None  # only max_chunks (tests) stops early
+    steps = sum(s["steps"] for s in meta["splits"].values())
+    print(f"collected {cfg.episodes} train + {cfg.val_episodes} val episodes ({steps} steps, "
+          f"{cfg.render_size} px) into {args.out} in {time.time() - start:.0f} s")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from wag_plan.data.stats import dataset_stats, write_preview
+
+    stats = dataset_stats(args.data)
+    for key, value in stats.items():
+        print(f"  {key:28s} {json.dumps(value)}")
+    if args.json:
+        write_json_atomic(args.json, stats)
+    if args.preview:
+        write_preview(args.data, args.preview)
+    print(f"{args.data}: {stats['episodes']} episodes, {stats['steps']} steps, "
+          f"{stats['nontrivial_window_fraction']:.3f} of 25-step goals non-trivial, "
+          f"median goal distance {stats['goal_distance_px']:.1f} px")
+    return 0
+
+
+def _expert_eval(args: argparse.Namespace) -> int:
+    from wag_plan.expert import ExpertConfig, evaluate_expert
+
+    result = evaluate_expert(ExpertConfig(), episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
+    if args.json:
+        write_json_atomic(args.json, result.to_json())
+    print(f"expert (noise-free): success {result.success_rate:.3f} over {result.episodes} episodes, "
+          f"final error {result.mean_final_pos_error:.1f} px / {result.mean_final_angle_error:.3f} rad, "
+          f"{result.mean_steps_to_success:.0f} steps to success")
+    return 0
+
+
+def _import_zarr(args: argparse.Namespace) -> int:
+    from wag_plan.data.zarr_import import import_zarr
+
+    meta = import_zarr(args.zarr, args.out, render_size=args.render_size, val_episodes=args.val_episodes,
+                       progress=not args.no_progress)
+    print(f"imported {args.zarr} into {args.out}: {meta['splits']}, max replay deviation "
+          f"{meta['import']['max_state_deviation']:.2e}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from wag_plan.data.collect import CollectConfig
+
+    defaults = CollectConfig()
+    p = subparsers.add_parser("collect", help="collect expert episodes into a dataset directory",
+                              description="Run the noisy scripted expert and write a dataset (docs/FORMATS.md).")
+    p.add_argument("--out", required=True, help="dataset directory to create")
+    for name in ("episodes", "val_episodes", "episode_steps", "render_size", "seed", "chunk_episodes"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name),
+                       help=f"default {getattr(defaults, name)}")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (the data does not depend on it)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted collect in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_collect)
+
+    p = subparsers.add_parser("data-stats", help="dataset statistics and a preview mosaic",
+                              description="Counts, contact rate, 25-step goal difficulty, action spread.")
+    p.add_argument("data", help="dataset directory")
+    p.add_argument("--json", help="also write the statistics to this JSON file")
+    p.add_argument("--preview", help="write a PNG mosaic of frames")
+    p.set_defaults(func=_stats)
+
+    p = subparsers.add_parser("expert-eval", help="success rate of the noise-free scripted expert",
+                              description="Run the expert from random starts towards random target poses.")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--json", help="write the result to this JSON file")
+    p.set_defaults(func=_expert_eval)
+
+    p = subparsers.add_parser("import-zarr", help="import a Diffusion Policy / LeRobot PushT zarr",
+                              description="Re-simulate a PushT zarr's episodes in our world into our format.")
+    p.add_argument("zarr", help="path of the .zarr store")
+    p.add_argument("--out", required=True, help="dataset directory to create")
+    p.add_argument("--render-size", type=int, default=64)
+    p.add_argument("--val-episodes", type=int, default=10)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_import_zarr)
+
+

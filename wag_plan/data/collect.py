@@ -1,0 +1,212 @@
+"""`wag-plan collect`: expert episodes rendered into the dataset format, resumable and worker-count independent.
+
+Each episode is seeded from ``(seed, split, index)`` alone, and episodes are
+grouped into chunks that are saved as they finish under ``OUT/.partial/``; so a
+dataset is the same bit for bit whatever the worker count, and an interrupted
+collect resumes where it stopped. The final split arrays and ``meta.json``
+(last) are written once every chunk is done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import wag_plan
+from envs import ENV_ID, REFERENCE_EXACT, PushTEnv
+from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance
+from wag_plan.atomic_io import write_json_atomic
+from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, write_meta, write_split
+from wag_plan.expert import COLLECT_EXPERT, ExpertConfig, PushExpert, random_target_pose
+
+SPLIT_STREAMS = {"train": 0, "val": 1}  # SeedSequence stream per split (2 is expert-eval's)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What `wag-plan collect` produces by default: 1000 train + 150 val episodes of 200 steps at 64 px."""
+
+    episodes: int = 1000
+    val_episodes: int = 150
+    episode_steps: int = 200
+    render_size: int = 64
+    seed: int = 0
+    chunk_episodes: int = 10
+    goal_zone_prob: float = 0.5  # chance that a new expert target is the env's fixed goal zone
+    expert: ExpertConfig = field(default_factory=lambda: COLLECT_EXPERT)
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.val_episodes < 0 or self.episode_steps < 2 or self.chunk_episodes < 1:
+            raise ValueError(f"collect needs episodes >= 1, val_episodes >= 0, episode_steps >= 2 and "
+                             f"chunk_episodes >= 1; got {self.episodes}, {self.val_episodes}, "
+                             f"{self.episode_steps}, {self.chunk_episodes}")
+
+    def to_json(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def run_episode(cfg: CollectConfig, split: str, index: int) -> dict[str, np.ndarray]:
+    """One expert episode: per-row arrays (episode_steps, ...) named as in docs/FORMATS.md.
+
+    The expert pursues a random target pose and draws a new one whenever the
+    block reaches it, so every episode keeps pushing for its whole length.
+    """
+    env_seq, expert_seq = np.random.SeedSequence([cfg.seed, SPLIT_STREAMS[split], index]).spawn(2)
+    rng = np.random.default_rng(expert_seq)
+    env = PushTEnv(obs_type="state", action_mode="absolute", render_size=cfg.render_size)
+    obs, _ = env.reset(seed=int(env_seq.generate_state(1)[0]))
+    expert = PushExpert(cfg.expert, rng)
+    target = random_target_pose(rng, cfg.goal_zone_prob)
+    expert.reset(target)
+    n = cfg.episode_steps
+    rows: dict[str, np.ndarray] = {
+        "pixels": np.empty((n, cfg.render_size, cfg.render_size, 3), np.uint8),
+        "state": np.empty((n, 7), np.float32), "proprio": np.empty((n, 4), np.float32),
+        "action_rel": np.empty((n, 2), np.float32), "action_abs": np.empty((n, 2), np.float32),
+        "sim_state": np.empty((n, 10), np.float64), "contacts": np.empty(n, np.int16),
+        "target_pose": np.empty((n, 3), np.float32),
+    }
+    for t in range(n):
+        sim = env.get_state()
+        block = sim[2:5]
+        if np.hypot(*(block[:2] - target[:2])) < SUCCESS_POS_PX and angle_distance(block[2], target[2]) \
+                < SUCCESS_ANGLE_RAD:
+            target = random_target_pose(rng, cfg.goal_zone_prob)
+            expert.reset(target)
+        action = expert.act(sim)  # float32 absolute target: replaying the stored value is exact
+        rows["pixels"][t] = env.render_state(sim)
+        rows["state"][t] = obs
+        rows["proprio"][t] = obs[[0, 1, 5, 6]]
+        rows["action_abs"][t] = action
+        rows["action_rel"][t] = (action.astype(np.float64) - sim[:2]) / 100.0
+        rows["sim_state"][t] = sim
+        rows["target_pose"][t] = target
+        obs, _, _, _, info = env.step(action.astype(np.float64))
+        rows["contacts"][t] = info["n_contacts"]
+    return rows
+
+
+def _chunks(cfg: CollectConfig) -> list[tuple[str, int, int]]:
+    """(split, first episode index, episode count) of every chunk, in dataset order."""
+    out = []
+    for split, total in (("train", cfg.episodes), ("val", cfg.val_episodes)):
+        out += [(split, first, min(cfg.chunk_episodes, total - first)) for first in range(0, total, cfg.chunk_episodes)]
+    return out
+
+
+def _chunk_path(partial: Path, split: str, first: int) -> Path:
+    return partial / f"{split}_{first:06d}.npz"
+
+
+def _run_chunk(job: tuple[CollectConfig, str, int, int, str]) -> int:
+    """Collect one chunk and save it atomically; returns its step count."""
+    cfg, split, first, count, partial = job
+    episodes = [run_episode(cfg, split, first + i) for i in range(count)]
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+    path = _chunk_path(Path(partial), split, first)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return count * cfg.episode_steps
+
+
+def _iter_episodes(partial: Path, chunks: list[tuple[str, int, int]], steps: int):
+    for split, first, count in chunks:
+        with np.load(_chunk_path(partial, split, first)) as z:
+            arrays = {k: z[k] for k in z.files}
+        for i in range(count):
+            yield {k: v[i * steps:(i + 1) * steps] for k, v in arrays.items()}
+
+
+def build_meta(render_size: int, policy: dict[str, Any], seed: int, splits: dict[str, dict[str, int]],
+               root: str | os.PathLike, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """meta.json content, with normalisation statistics computed on ``root/train``'s arrays."""
+    train = Path(root) / "train"
+    action = np.load(train / "action_rel.npy", mmap_mode="r").astype(np.float64)
+    proprio = np.load(train / "proprio.npy", mmap_mode="r").astype(np.float64)
+    import pymunk
+
+    return {
+        "format_version": FORMAT_VERSION,
+        "render_size": render_size,
+        "env": {"id": ENV_ID, "action_mode": "absolute", "render_size": render_size, "with_target": True,
+                "pymunk": pymunk.version, "reference_exact": REFERENCE_EXACT},
+        "policy": policy,
+        "seed": seed,
+        "wag_plan_version": wag_plan.__version__,
+        "splits": splits,
+        "stats": {"action_rel_mean": action.mean(0).tolist(), "action_rel_std": action.std(0).tolist(),
+                  "proprio_mean": proprio.mean(0).tolist(), "proprio_std": proprio.std(0).tolist()},
+        **(extra or {}),
+    }
+
+
+def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
+            progress: bool = True, max_chunks: int | None = None) -> dict[str, Any] | None:
+    """Collect the dataset into ``out``; returns its meta, or None when stopped after ``max_chunks`` chunks.
+
+    ``resume``: continue the interrupted collect in ``out`` (its settings must match ``cfg``).
+    """
+    out = Path(out)
+    partial = out / PARTIAL_DIR
+    if (out / "meta.json").exists():
+        raise ValueError(f"{out} already holds a complete dataset; choose another --out or delete it")
+    settings = cfg.to_json()
+    if partial.exists():
+        if not resume:
+            raise ValueError(f"{out} holds an interrupted collect; add --resume to finish it, or delete {partial}")
+        saved = json.loads((partial / "config.json").read_text()) if (partial / "config.json").is_file() else None
+        if saved != settings:
+            raise ValueError(f"{out} was being collected with other settings ({saved}); resume with the same "
+                             "flags, or delete the folder")
+    else:
+        partial.mkdir(parents=True)
+        write_json_atomic(partial / "config.json", settings)
+    chunks = _chunks(cfg)
+    todo = [c for c in chunks if not _chunk_path(partial, c[0], c[1]).exists()]
+    if max_chunks is not None:
+        todo = todo[:max_chunks]
+    jobs = [(cfg, split, first, count, str(partial)) for split, first, count in todo]
+    start = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=sum(c[2] for c in todo), unit="ep", desc="collect")
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            _run_chunk(job)
+            if bar is not None:
+                bar.update(job[3])
+    else:
+        # spawn: workers import only numpy/pymunk, whatever the parent has loaded (torch threads, fork safety).
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for steps in pool.imap_unordered(_run_chunk, jobs):
+                if bar is not None:
+                    bar.update(steps // cfg.episode_steps)
+    if bar is not None:
+        bar.close()
+    if any(not _chunk_path(partial, c[0], c[1]).exists() for c in chunks):
+        return None
+    splits = {}
+    for split, total in (("train", cfg.episodes), ("val", cfg.val_episodes)):
+        if total == 0:
+            continue
+        split_chunks = [c for c in chunks if c[0] == split]
+        write_split(out / split, _iter_episodes(partial, split_chunks, cfg.episode_steps),
+                    total * cfg.episode_steps, cfg.render_size)
+        splits[split] = {"episodes": total, "steps": total * cfg.episode_steps}
+    policy = {"name": "push_expert", "config": settings["expert"], "goal_zone_prob": cfg.goal_zone_prob}
+    meta = build_meta(cfg.render_size, policy, cfg.seed, splits, out,
+                      extra={"collect": settings, "collect_wall_s": round(time.time() - start, 1)})
+    write_meta(out, meta)
+    shutil.rmtree(partial)
+    return meta

@@ -1,0 +1,80 @@
+"""What a dataset holds: counts, contact rate, how hard its 25-step goals are, and a preview image."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from envs import goal_errors, is_goal_reached
+from wag_plan.data.format import PushTDataset
+from wag_plan.data.windows import window_starts
+
+GOAL_OFFSET = 25  # env steps between an evaluation start and its goal (REFERENCE.md section 3)
+
+
+def dataset_stats(root: str | os.PathLike, goal_offset: int = GOAL_OFFSET) -> dict[str, Any]:
+    """Statistics over all splits.
+
+    ``windows``: start rows with a goal ``goal_offset`` steps later in the same
+    episode (the evaluation's start/goal pairs); ``nontrivial_window_fraction``:
+    share of those whose start does not already meet the success criterion
+    against the goal (so doing nothing fails); ``goal_distance_px``: their median
+    start-to-goal distance (agent and block xy jointly, the criterion's norm).
+    """
+    ds = PushTDataset(root)
+    episodes = steps = windows = nontrivial = contact_rows = 0
+    contact_known = True
+    distances: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    splits: dict[str, dict[str, int]] = {}
+    for name in ds.split_names:
+        split = ds[name]
+        splits[name] = {"episodes": split.n_episodes, "steps": split.n_steps}
+        episodes += split.n_episodes
+        steps += split.n_steps
+        state = np.asarray(split.state, dtype=np.float64)
+        starts = window_starts(split.episode_ends, goal_offset + 1, 1)
+        start, goal = state[starts], state[starts + goal_offset]
+        windows += len(starts)
+        nontrivial += int((~is_goal_reached(start, goal)).sum())
+        distances.append(goal_errors(start, goal)[0])
+        actions.append(np.asarray(split.action_rel, dtype=np.float64))
+        if split.contacts is None:
+            contact_known = False
+        else:
+            contact_rows += int((np.asarray(split.contacts) > 0).sum())
+    all_actions = np.concatenate(actions)
+    all_distances = np.concatenate(distances)
+    return {
+        "episodes": episodes,
+        "steps": steps,
+        "splits": splits,
+        "contact_fraction": contact_rows / steps if contact_known else None,
+        "windows": windows,
+        "goal_offset": goal_offset,
+        "nontrivial_window_fraction": nontrivial / windows if windows else None,
+        "goal_distance_px": float(np.median(all_distances)) if windows else None,
+        "action_std": float(all_actions.std(0).mean()),
+        "action_abs_mean": float(np.abs(all_actions).mean()),
+    }
+
+
+def write_preview(root: str | os.PathLike, png: str | os.PathLike, grid: int = 4, tile: int = 128,
+                  split: str = "train") -> None:
+    """A ``grid`` x ``grid`` mosaic of frames spread evenly over ``split``, each ``tile`` px (written atomically)."""
+    frames = PushTDataset(root)[split].pixels
+    rows = np.linspace(0, len(frames) - 1, grid * grid).astype(np.int64)
+    tiles = [cv2.resize(np.asarray(frames[r]), (tile, tile), interpolation=cv2.INTER_NEAREST) for r in rows]
+    mosaic = np.concatenate([np.concatenate(tiles[i * grid:(i + 1) * grid], axis=1) for i in range(grid)], axis=0)
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(mosaic, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"could not encode the preview for {png}")
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_name(f".{png.name}.tmp")
+    tmp.write_bytes(encoded.tobytes())
+    os.replace(tmp, png)
