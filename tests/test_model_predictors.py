@@ -218,6 +218,9 @@ def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
     history = _history(2, horizon=4)
     with torch.no_grad():
         torch.testing.assert_close(loaded.predictor.rollout(*history).slots, model.rollout(*history).slots)
+    if isinstance(cfg, WagConfig):
+        sliding = load_predictor(path, beyond_horizon="slide").predictor
+        assert sliding.config.beyond_horizon == "slide" and sliding.max_chunk == 3
     other = WagConfig(**{**TINY_WAG, "mlp_width": 64}) if isinstance(cfg, WagConfig) else \
         CJepaConfig(**{**TINY_CJEPA, "depth": 2})
     with pytest.raises(ValueError, match="different config") as err:

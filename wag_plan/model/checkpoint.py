@@ -9,6 +9,7 @@ A checkpoint is a dict (loadable with ``weights_only=True``) holding:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -65,11 +66,13 @@ class LoadedPredictor:
 
 
 def load_predictor(path: str | os.PathLike, requested: PredictorConfig | dict[str, Any] | None = None,
-                   device: str | torch.device = "cpu") -> LoadedPredictor:
+                   device: str | torch.device = "cpu", beyond_horizon: str | None = None) -> LoadedPredictor:
     """Load a predictor checkpoint (``best.pt`` or ``last.pt``).
 
     ``requested``: the config the caller expects; a checkpoint trained with a
     different one is refused, showing both. None accepts the saved config.
+    ``beyond_horizon``: for a WaG predictor, override how rollouts longer than
+    T_p go on ("memory" | "slide"); it changes no weight, only the rollout.
     """
     checkpoint = load_torch_checked(path, PREDICTOR_KIND)
     saved = checkpoint.get("config")
@@ -78,7 +81,12 @@ def load_predictor(path: str | os.PathLike, requested: PredictorConfig | dict[st
     if requested is not None:
         wanted = requested if isinstance(requested, dict) else requested.to_dict()
         check_config_matches(path, saved, wanted)
-    predictor = build_predictor(config_from_dict(saved))
+    config = config_from_dict(saved)
+    if beyond_horizon is not None:
+        if not isinstance(config, WagConfig):
+            raise ValueError(f"{path}: beyond_horizon applies to WaG predictors only, this is {saved['predictor']!r}")
+        config = dataclasses.replace(config, beyond_horizon=beyond_horizon)
+    predictor = build_predictor(config)
     try:
         predictor.load_state_dict(checkpoint["state_dict"])
     except (KeyError, RuntimeError) as err:
