@@ -145,3 +145,13 @@ def test_stats_and_preview(tmp_path: Path) -> None:
     write_preview(root, png, grid=2, tile=64)
     image = cv2.imread(str(png))
     assert image is not None and image.shape == (128, 128, 3)
+
+
+def test_nontrivial_windows_count_block_motion_only(tmp_path: Path) -> None:
+    """The agent walks 25 px per window but the block stays put: no window is a non-trivial goal."""
+    root = tmp_path / "still"
+    write_split(root / "train", [synthetic_episode(40, 0, moving=False)], 40, RENDER)
+    write_meta(root, build_meta(RENDER, {"name": "synthetic"}, 0, {"train": {"episodes": 1, "steps": 40}}, root))
+    stats = dataset_stats(root)
+    assert stats["windows"] == 15 and stats["nontrivial_window_fraction"] == 0.0
+    assert stats["goal_distance_px"] == pytest.approx(25.0)
