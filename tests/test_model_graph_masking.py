@@ -6,7 +6,8 @@ import math
 
 import torch
 
-from wag_plan.model.graph import CompleteGraph, Graph, KnnGraph, UniformIidGraph, UniformSubsetGraph
+from wag_plan.model.graph import (ActionToAllGraph, CompleteGraph, Graph, KnnGraph, UniformIidGraph,
+                                  UniformSubsetGraph)
 from wag_plan.model.masking import (BatchShard, CentralityMasker, MaskToken, RandomMasker, TemporalDynamicsMasker,
                                     centrality_scores, temporal_dynamics_scores)
 
@@ -117,3 +118,15 @@ def test_mask_token_leaves_the_first_frame_and_the_other_tokens() -> None:
     assert torch.equal(out[0, 1:, 1], mask_token.token.detach().expand(2, 8))
     assert torch.equal(out[1, 1:, 3], mask_token.token.detach().expand(2, 8))
     assert torch.equal(out[0, 1:, 0], tokens[0, 1:, 0])
+
+
+def test_action_to_all_keeps_the_latent_edges_and_adds_the_action_to_every_node() -> None:
+    # The same 4 nodes as the hand-computed KNN case: node 3 (at -90 degrees) plays the action token,
+    # which node 2's two nearest neighbours (1 and 0) leave out.
+    nodes = torch.tensor([[_unit(0), _unit(20), _unit(50), _unit(-90)]])
+    base, graph = KnnGraph(2)(nodes), ActionToAllGraph(KnnGraph(2))(nodes)
+    assert graph.n_neighbours == 3
+    torch.testing.assert_close(graph.neighbours[..., :2], base.neighbours)
+    torch.testing.assert_close(graph.weights[..., :2], base.weights)
+    assert graph.neighbours[..., 2].tolist() == [[3, 3, 3, 3]] and graph.weights[..., 2].tolist() == [[1.0] * 4]
+    assert graph.membership()[0, 2, 3] and not base.membership()[0, 2, 3]

@@ -174,6 +174,7 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
     [dict(masking=m) for m in ("centrality", "temporal", "random", "none")] + \
     [dict(mask_scope=s) for s in ("batch", "instance")] + \
     [dict(tgnn=False), dict(memory_predictor=False), dict(beyond_horizon="slide"),
+     dict(action_edges="all"), dict(action_edges="all", graph="none", masking="random"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 

@@ -20,12 +20,14 @@ MaskingKind = Literal["centrality", "temporal", "random", "none"]
 MaskScope = Literal["batch", "instance"]
 BeyondHorizon = Literal["memory", "slide"]
 AttentionKind = Literal["full", "causal"]
+ActionEdges = Literal["graph", "all"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
 MASKING_KINDS: tuple[str, ...] = ("centrality", "temporal", "random", "none")
 MASK_SCOPES: tuple[str, ...] = ("batch", "instance")
 BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
+ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 
 # Width of the paper's MLPs. WaG's default is 128 so that one planning call
 # (300 candidates x 5 steps, ~2.7 GFLOP at 128 against ~31 at 2048) fits in
@@ -83,12 +85,16 @@ class WagConfig:
     lambda_futu: float = 1.0
     proprio_loss_weight: float = 1.0
     beyond_horizon: BeyondHorizon = "memory"
+    # "graph": the action token reaches a node only if the latent graph picks it (the paper);
+    # "all": plus a fixed action -> every node edge (see graph.ActionToAllGraph for why).
+    action_edges: ActionEdges = "graph"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)
+        _check_choice("action_edges", self.action_edges, ACTION_EDGES)
         _check_positive(n_slots=self.n_slots, slot_dim=self.slot_dim, proprio_dim=self.proprio_dim,
                         frameskip=self.frameskip, pred_len=self.pred_len,
                         mlp_width=self.mlp_width, proprio_head_width=self.proprio_head_width)

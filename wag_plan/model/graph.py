@@ -139,17 +139,44 @@ class CompleteGraph:
         return Graph(neighbours, torch.ones(neighbours.shape, dtype=nodes.dtype, device=nodes.device))
 
 
-GraphConstructor = KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph
+class ActionToAllGraph:
+    """Another constructor's graph plus one fixed edge from the action token (the LAST node) to
+    every node, with weight 1.
+
+    Why: with K = 2 cosine neighbours among 7 nodes, a trained WaG's slots may never pick the
+    action token, and then no action reaches the objects (measured on our PushT checkpoint: the
+    predicted slots did not change at all with the candidate actions). The latent edges among
+    the other nodes are untouched. Not for graphs over slots alone (no action node there).
+    """
+
+    def __init__(self, base: KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph) -> None:
+        self.base = base
+
+    def __call__(self, nodes: Tensor) -> Graph:
+        graph = self.base(nodes)
+        action = torch.full((*graph.neighbours.shape[:-1], 1), nodes.shape[-2] - 1, dtype=graph.neighbours.dtype,
+                            device=nodes.device)
+        ones = torch.ones(action.shape, dtype=graph.weights.dtype, device=nodes.device)
+        return Graph(torch.cat([graph.neighbours, action], -1), torch.cat([graph.weights, ones], -1))
 
 
-def build_graph_constructor(kind: str, k: int) -> GraphConstructor:
-    """The constructor named by ``WagConfig.graph``."""
+GraphConstructor = KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph | ActionToAllGraph
+
+
+def build_graph_constructor(kind: str, k: int, action_edges: str = "graph") -> GraphConstructor:
+    """The constructor named by ``WagConfig.graph`` (and ``WagConfig.action_edges``)."""
     if kind == "knn":
-        return KnnGraph(k)
-    if kind == "uniform-iid":
-        return UniformIidGraph(k)
-    if kind == "uniform-subset":
-        return UniformSubsetGraph(k)
-    if kind == "none":
-        return CompleteGraph()
-    raise ValueError(f"unknown graph kind {kind!r}")
+        base: GraphConstructor = KnnGraph(k)
+    elif kind == "uniform-iid":
+        base = UniformIidGraph(k)
+    elif kind == "uniform-subset":
+        base = UniformSubsetGraph(k)
+    elif kind == "none":
+        base = CompleteGraph()
+    else:
+        raise ValueError(f"unknown graph kind {kind!r}")
+    if action_edges == "graph":
+        return base
+    if action_edges == "all":
+        return ActionToAllGraph(base)
+    raise ValueError(f"unknown action_edges {action_edges!r}")
