@@ -16,6 +16,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.data.cli",
     "wag_plan.encoders.cli",
     "wag_plan.training.command",
+    "wag_plan.model.probe",
     "wag_plan.evaluation.cli",
     "wag_plan.reproduce",
 )

@@ -1,0 +1,51 @@
+"""`wag-plan probe-predictor` on a fake dataset: the copy baseline is computed right, and a model
+whose rollout ignores the actions is reported as such."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from test_train_data import FAKE_HASH, make_fake_dataset
+from wag_plan.atomic_io import save_torch_atomic
+from wag_plan.cli import main
+from wag_plan.data.windows import frame_rows
+from wag_plan.model import WagConfig, build_predictor
+from wag_plan.model.checkpoint import checkpoint_dict
+from wag_plan.model.normalization import NormStats
+
+
+def _checkpoint(root: Path, path: Path, cut_actions: bool) -> Path:
+    torch.manual_seed(0)
+    model = build_predictor(WagConfig(slot_dim=128, mlp_width=32, proprio_head_width=16))
+    if cut_actions:  # an action embedding of zeros: nothing can depend on the actions
+        for p in model.tokenizer.action_encoder.parameters():
+            torch.nn.init.zeros_(p)
+    stats = NormStats.from_dataset_meta(json.loads((root / "meta.json").read_text()), frameskip=5)
+    save_torch_atomic(path, checkpoint_dict(model, stats, FAKE_HASH, epoch=0, val_loss=0.0))
+    return path
+
+
+def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=2, length=40)
+    out = tmp_path / "probe.json"
+    assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "wag.pt", False)),
+                 "--data", str(root), "--windows", "20", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["windows"] == 20 and set(result["tokens"]) == {"background", "goal_zone", "block", "agent",
+                                                                 "proprio"}
+    assert all(row["action_effect"] > 0 for row in result["tokens"].values())
+    # The copy baseline over ALL val windows, by hand, bounds the sampled one's scale.
+    slots = np.load(root / "slots" / FAKE_HASH / "val" / "slots.npy").astype(np.float32)
+    starts = np.concatenate([np.arange(0, 15), np.arange(40, 55)])
+    rows = frame_rows(starts, 6, 5)
+    by_hand = ((slots[rows[:, 3:], 2] - slots[rows[:, 2:3], 2]) ** 2).mean()
+    assert 0.3 * by_hand < result["tokens"]["block"]["copy_mse"] < 3 * by_hand
+    assert "tokens that ignore the actions: none" in capsys.readouterr().out
+
+    assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "cut.pt", True)),
+                 "--data", str(root), "--windows", "20"]) == 0
+    assert "ignore the actions: goal_zone, block, agent, proprio" in capsys.readouterr().out
