@@ -47,6 +47,29 @@ def save_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (an encoded image, say)."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
+    """``np.savez`` (or ``savez_compressed``) of ``arrays`` to ``path`` atomically."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def save_torch_atomic(path: str | os.PathLike, obj: dict[str, Any]) -> None:
     """``torch.save`` to a temp file, then rename. ``obj`` must hold only tensors,
     plain Python containers, strings and numbers so it loads with ``weights_only``."""

@@ -24,7 +24,7 @@ import numpy as np
 import wag_plan
 from envs import ENV_ID, REFERENCE_EXACT, PushTEnv
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance
-from wag_plan.atomic_io import write_json_atomic
+from wag_plan.atomic_io import save_npz_atomic, write_json_atomic
 from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, write_meta, write_split
 from wag_plan.expert import COLLECT_EXPERT, ExpertConfig, PushExpert, random_target_pose
 
@@ -54,6 +54,36 @@ class CollectConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
+def empty_rows(n: int, render_size: int) -> dict[str, np.ndarray]:
+    """Uninitialised per-row arrays of one episode, named and typed as in docs/FORMATS.md."""
+    return {
+        "pixels": np.empty((n, render_size, render_size, 3), np.uint8),
+        "state": np.empty((n, 7), np.float32), "proprio": np.empty((n, 4), np.float32),
+        "action_rel": np.empty((n, 2), np.float32), "action_abs": np.empty((n, 2), np.float32),
+        "sim_state": np.empty((n, 10), np.float64), "contacts": np.empty(n, np.int16),
+        "target_pose": np.empty((n, 3), np.float32),
+    }
+
+
+def record_step(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndarray, sim: np.ndarray,
+                action: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Fill row ``t`` (the frame before the action, the action, the target pose), take the
+    absolute-mode step, record its contacts; returns the next observation.
+
+    obs: (7,) state observation; sim: (10,) ``env.get_state()``; action: (2,) float32 px target.
+    """
+    rows["pixels"][t] = env.render_state(sim)
+    rows["state"][t] = obs
+    rows["proprio"][t] = obs[[0, 1, 5, 6]]
+    rows["action_abs"][t] = action
+    rows["action_rel"][t] = (action.astype(np.float64) - sim[:2]) / 100.0
+    rows["sim_state"][t] = sim
+    rows["target_pose"][t] = target
+    obs, _, _, _, info = env.step(action.astype(np.float64))
+    rows["contacts"][t] = info["n_contacts"]
+    return obs
+
+
 def run_episode(cfg: CollectConfig, split: str, index: int) -> dict[str, np.ndarray]:
     """One expert episode: per-row arrays (episode_steps, ...) named as in docs/FORMATS.md.
 
@@ -67,15 +97,8 @@ def run_episode(cfg: CollectConfig, split: str, index: int) -> dict[str, np.ndar
     expert = PushExpert(cfg.expert, rng)
     target = random_target_pose(rng, cfg.goal_zone_prob)
     expert.reset(target)
-    n = cfg.episode_steps
-    rows: dict[str, np.ndarray] = {
-        "pixels": np.empty((n, cfg.render_size, cfg.render_size, 3), np.uint8),
-        "state": np.empty((n, 7), np.float32), "proprio": np.empty((n, 4), np.float32),
-        "action_rel": np.empty((n, 2), np.float32), "action_abs": np.empty((n, 2), np.float32),
-        "sim_state": np.empty((n, 10), np.float64), "contacts": np.empty(n, np.int16),
-        "target_pose": np.empty((n, 3), np.float32),
-    }
-    for t in range(n):
+    rows = empty_rows(cfg.episode_steps, cfg.render_size)
+    for t in range(cfg.episode_steps):
         sim = env.get_state()
         block = sim[2:5]
         if np.hypot(*(block[:2] - target[:2])) < SUCCESS_POS_PX and angle_distance(block[2], target[2]) \
@@ -83,15 +106,7 @@ def run_episode(cfg: CollectConfig, split: str, index: int) -> dict[str, np.ndar
             target = random_target_pose(rng, cfg.goal_zone_prob)
             expert.reset(target)
         action = expert.act(sim)  # float32 absolute target: replaying the stored value is exact
-        rows["pixels"][t] = env.render_state(sim)
-        rows["state"][t] = obs
-        rows["proprio"][t] = obs[[0, 1, 5, 6]]
-        rows["action_abs"][t] = action
-        rows["action_rel"][t] = (action.astype(np.float64) - sim[:2]) / 100.0
-        rows["sim_state"][t] = sim
-        rows["target_pose"][t] = target
-        obs, _, _, _, info = env.step(action.astype(np.float64))
-        rows["contacts"][t] = info["n_contacts"]
+        obs = record_step(rows, t, env, obs, sim, action, target)
     return rows
 
 
@@ -112,10 +127,7 @@ def _run_chunk(job: tuple[CollectConfig, str, int, int, str]) -> int:
     cfg, split, first, count, partial = job
     episodes = [run_episode(cfg, split, first + i) for i in range(count)]
     arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
-    path = _chunk_path(Path(partial), split, first)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    save_npz_atomic(_chunk_path(Path(partial), split, first), arrays)
     return count * cfg.episode_steps
 
 

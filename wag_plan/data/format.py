@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from wag_plan.atomic_io import write_json_atomic
+from wag_plan.atomic_io import save_npy_atomic, write_json_atomic
 
 FORMAT_VERSION = 1
 PARTIAL_DIR = ".partial"
@@ -86,10 +86,7 @@ def write_split(folder: str | os.PathLike, episodes: Iterable[dict[str, np.ndarr
         mm.flush()
         del mm
         os.replace(tmp, folder / f"{name}.npy")
-    tmp_ends = folder / ".episode_ends.npy.tmp"
-    with open(tmp_ends, "wb") as f:
-        np.save(f, np.asarray(ends, dtype=np.int64))
-    os.replace(tmp_ends, folder / "episode_ends.npy")
+    save_npy_atomic(folder / "episode_ends.npy", np.asarray(ends, dtype=np.int64))
 
 
 def write_meta(root: str | os.PathLike, meta: dict[str, Any]) -> None:

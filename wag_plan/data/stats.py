@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -11,6 +10,7 @@ import numpy as np
 
 from envs import goal_errors
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance, t_polygons
+from wag_plan.atomic_io import write_bytes_atomic
 from wag_plan.data.format import PushTDataset
 from wag_plan.data.windows import window_starts
 
@@ -92,8 +92,4 @@ def write_preview(root: str | os.PathLike, png: str | os.PathLike, grid: int = 4
     ok, encoded = cv2.imencode(".png", cv2.cvtColor(mosaic, cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"could not encode the preview for {png}")
-    png = Path(png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png.with_name(f".{png.name}.tmp")
-    tmp.write_bytes(encoded.tobytes())
-    os.replace(tmp, png)
+    write_bytes_atomic(png, encoded.tobytes())

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from envs import PushTEnv
+from wag_plan.atomic_io import save_npz_atomic
 
 BUNDLE_FORMAT_VERSION = 1
 BUNDLE_KIND = "wag_plan_eval_episodes"
@@ -124,18 +124,6 @@ class EpisodeBundle:
         return self.sim_state[idx[:, 0]], self.action_abs[idx[:, :-1]], self.sim_state[idx[:, -1]]
 
 
-def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    """``np.savez_compressed`` to a temporary sibling, then rename: never a half-written bundle."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
 def _dataset_meta(dataset_dir: Path) -> dict[str, Any]:
     meta_path = dataset_dir / "meta.json"
     if not meta_path.is_file():
@@ -193,13 +181,13 @@ def export_bundle(dataset_dir: str | os.PathLike, out_path: str | os.PathLike, *
         "source": {"dataset": str(dataset_dir), "policy": meta.get("policy"), "seed": meta.get("seed"),
                    "splits": meta.get("splits")},
     }
-    _save_npz_atomic(Path(out_path),
-                     episode_ends=np.asarray(arrays["episode_ends"], dtype=np.int64), rows=rows,
-                     sim_state=np.asarray(arrays["sim_state"][rows], dtype=np.float64),
-                     state=np.asarray(arrays["state"][rows], dtype=np.float32),
-                     action_rel=np.asarray(arrays["action_rel"][rows], dtype=np.float32),
-                     action_abs=np.asarray(arrays["action_abs"][rows], dtype=np.float32),
-                     meta=np.frombuffer(json.dumps(bundle_meta).encode(), dtype=np.uint8))
+    save_npz_atomic(Path(out_path), dict(
+        episode_ends=np.asarray(arrays["episode_ends"], dtype=np.int64), rows=rows,
+        sim_state=np.asarray(arrays["sim_state"][rows], dtype=np.float64),
+        state=np.asarray(arrays["state"][rows], dtype=np.float32),
+        action_rel=np.asarray(arrays["action_rel"][rows], dtype=np.float32),
+        action_abs=np.asarray(arrays["action_abs"][rows], dtype=np.float32),
+        meta=np.frombuffer(json.dumps(bundle_meta).encode(), dtype=np.uint8)), compressed=True)
     return bundle_meta
 
 

@@ -24,9 +24,7 @@ import numpy as np
 import torch
 
 from wag_plan.atomic_io import write_json_atomic
-
-SLOT_NAMES = ("background", "goal_zone", "block", "agent")
-
+from wag_plan.encoders.protocol import SLOT_NAMES
 
 @torch.inference_mode()
 def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, seed: int = 0,
