@@ -16,32 +16,28 @@ import numpy as np
 
 from envs import PushTEnv
 from envs.geometry import GOAL_ZONE_POSE
-from wag_plan.data.collect import build_meta
+from envs.physics import SIM_STATE_DIM
+from wag_plan.data.collect import build_meta, empty_rows, record_step
 from wag_plan.data.format import write_meta, write_split
 
 
 def _replay(states: np.ndarray, actions: np.ndarray, render_size: int) -> tuple[dict[str, np.ndarray], float]:
     """Re-simulate one episode. states: (T, 5) recorded before each action; actions: (T, 2) px."""
     env = PushTEnv(obs_type="state", action_mode="absolute", render_size=render_size)
-    obs, _ = env.reset(options={"state": states[0].astype(np.float64)})
-    n = len(states)
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("pixels", "state", "proprio", "action_rel", "action_abs",
-                                                         "sim_state", "contacts", "target_pose")}
+    # Place the first recorded pose exactly (a fresh world, velocities zero: the zarr has none).
+    # Not options["state"]: the reference's set-state order moves the block by its centre-of-
+    # gravity offset whenever the angle is not 0, so a recorded pose would not come back.
+    start = np.zeros(SIM_STATE_DIM)
+    start[:5] = states[0, :5]
+    obs, _ = env.reset(options={"sim_state": start})
+    rows = empty_rows(len(states), render_size)
+    target = np.asarray(GOAL_ZONE_POSE, np.float32)  # the DP demos pursue the fixed goal zone
     deviation = 0.0
-    for t in range(n):
+    for t in range(len(states)):
         sim = env.get_state()
         deviation = max(deviation, float(np.abs(sim[:5] - states[t, :5]).max()))
-        action = actions[t].astype(np.float32)
-        rows["pixels"].append(env.render_state(sim))
-        rows["state"].append(obs)
-        rows["proprio"].append(obs[[0, 1, 5, 6]])
-        rows["action_abs"].append(action)
-        rows["action_rel"].append(((action.astype(np.float64) - sim[:2]) / 100.0).astype(np.float32))
-        rows["sim_state"].append(sim)
-        rows["target_pose"].append(np.asarray(GOAL_ZONE_POSE, np.float32))
-        obs, _, _, _, info = env.step(action.astype(np.float64))
-        rows["contacts"].append(np.int16(info["n_contacts"]))
-    return {k: np.stack(v) for k, v in rows.items()}, deviation
+        obs = record_step(rows, t, env, obs, sim, actions[t].astype(np.float32), target)
+    return rows, deviation
 
 
 def import_zarr(src: str | os.PathLike, out: str | os.PathLike, render_size: int = 64, val_episodes: int = 10,
