@@ -6,6 +6,7 @@ import json
 import shutil
 
 import cv2
+import numpy as np
 import pytest
 
 from wag_plan.cli import main
@@ -135,3 +136,32 @@ def test_video_with_a_decoder_shows_the_prediction_panel(dataset, checkpoint, tm
     cap = cv2.VideoCapture(str(video))
     assert cap.get(cv2.CAP_PROP_FRAME_WIDTH) == 2 * cap.get(cv2.CAP_PROP_FRAME_HEIGHT)  # observed | predicted
     cap.release()
+
+
+def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, checkpoint, tmp_path, capsys):
+    from envs import PushTEnv
+    from envs.geometry import goal_errors
+    from wag_plan.evaluation.episodes import build_episodes, load_bundle, observation_state
+    from wag_plan.evaluation.exploitation import recorded_relative_actions
+
+    # The recorded actions it scores are the ones that lead from each start to its goal.
+    bundle = load_bundle(checkpoint / "episodes.npz")
+    episodes = build_episodes(bundle, 0, 3, 25)
+    actions = recorded_relative_actions(bundle, episodes, 25)
+    env = PushTEnv(obs_type="state", action_mode="relative", render_size=bundle.render_size)
+    for episode, sequence in zip(episodes, actions):
+        env.reset(options={"sim_state": episode.start_sim})
+        for action in sequence:
+            env.step(action)
+        pos, ang = goal_errors(observation_state(env.get_state()), episode.goal_state)
+        assert pos < 2.0 and ang < 0.02
+
+    out = tmp_path / "exploit.json"
+    assert main(["check-exploitation", "--checkpoint", str(checkpoint), "--seed", "0", "--episodes", "3",
+                 "--samples", "8", "--elites", "2", "--iterations", "2", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert "summary: seed 0" in capsys.readouterr().out
+    assert 1 <= result["episodes"] == len(result["records"]) <= 3  # episodes solved at step 0 have no plan
+    for row in result["records"]:
+        assert all(np.isfinite(row[k]) for k in ("cost_plan", "cost_recorded", "cost_zero"))
+    assert 0.0 <= result["plan_beats_recorded"] <= 1.0

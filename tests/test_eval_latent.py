@@ -84,3 +84,24 @@ def test_latent_cost_is_last_step_mse():
     goal = LatentState(torch.zeros(2, 4, 8), torch.full((2, 4), 2.0))
     cost = LatentCost(LatentCostConfig(slot_weight=1.0, proprio_weight=0.5))(pred, goal)
     torch.testing.assert_close(cost, torch.full((2,), 1.0 + 0.5 * 4.0))
+
+
+def test_the_adapter_hands_the_predictor_normalised_slots_and_decodes_raw_ones():
+    from wag_plan.encoders import StateEncoder
+    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.model import NormStats, WagConfig, build_predictor
+
+    encoder = StateEncoder()
+    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4,
+                      slot_mean=tuple(np.linspace(-1, 1, 4 * 128)), slot_std=0.25)
+    model = EncoderPredictorModel(encoder, build_predictor(WagConfig(mlp_width=16)).eval(), stats,
+                                  torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    state = np.concatenate([rng.uniform(100, 400, (2, 3, 4)), rng.uniform(0, 6, (2, 3, 1)),
+                            np.zeros((2, 3, 2))], axis=-1).astype(np.float32)
+    pixels = np.zeros((2, 3, 64, 64, 3), dtype=np.uint8)
+    latent = model.encode(pixels, state[..., [0, 1, 5, 6]], state)
+    raw = encoder.encode(pixels=pixels.reshape(6, 64, 64, 3), state=state.reshape(6, 7)).reshape(2, 3, 4, 128)
+    expected = (raw - torch.tensor(stats.slot_mean, dtype=torch.float32).reshape(4, 128)) / 0.25
+    torch.testing.assert_close(latent.slots, expected)
+    torch.testing.assert_close(stats.denormalize_slots(latent.slots), raw, atol=1e-5, rtol=1e-5)

@@ -204,7 +204,7 @@ def test_cjepa_trains_one_step() -> None:
     assert float(parts.mask) > 0 and float(parts.futu) > 0
 
 
-STATS = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4)
+STATS = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4, slot_mean=(0.5,) * (4 * DIM), slot_std=0.1)
 
 
 @pytest.mark.parametrize("cfg", [WagConfig(**TINY_WAG), CJepaConfig(**TINY_CJEPA)], ids=["wag", "cjepa"])

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 import pytest
 
 from wag_plan.data.windows import action_blocks, frame_rows
@@ -108,6 +109,32 @@ def test_windows_read_the_rows_of_their_frames(tmp_path: Path) -> None:
     blocks = action_blocks(np.load(root / "train" / "action_rel.npy"), starts, 6, 5)
     assert batch.actions.shape == (2, 5, 10)
     np.testing.assert_allclose(stats.denormalize_actions(batch.actions.numpy()), blocks, atol=1e-5)
+
+
+def test_windows_normalise_slots_with_the_train_split_statistics(tmp_path: Path) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=1, length=40)
+    cache = open_slot_cache(root, FAKE_HASH, 4, 128)
+    stats = NormStats.from_dataset_meta(json.loads((root / "meta.json").read_text()), 5)
+    stats = stats.with_slot_statistics(cache["train"])
+    raw = cache["train"].astype(np.float64)
+    np.testing.assert_allclose(np.asarray(stats.slot_mean).reshape(4, 128), raw.mean(0), atol=1e-5)
+    assert stats.slot_std == pytest.approx(float(np.sqrt(((raw - raw.mean(0)) ** 2).mean())), rel=1e-5)
+    windows = SplitWindows(root, "train", cache["train"], n_frames=6, frameskip=5, stats=stats)
+    batch = windows.batch(np.arange(len(windows)))
+    rows = frame_rows(windows.starts, 6, 5)
+    np.testing.assert_allclose(stats.denormalize_slots(batch.slots.numpy()), raw[rows], atol=1e-4)
+    # Centred and unit-scale over the train split: the predictor's loss weighs the slots like the proprio.
+    every_row = stats.normalize_slots(raw.astype(np.float32))
+    assert abs(float(every_row.mean())) < 1e-4 and float(every_row.std()) == pytest.approx(1.0, rel=1e-3)
+    torch.testing.assert_close(stats.normalize_slots(torch.from_numpy(raw[:3].astype(np.float32))),
+                               torch.from_numpy(every_row[:3]))
+    with pytest.raises(ValueError, match="do not fit the slot statistics"):
+        stats.normalize_slots(np.zeros((2, 4, 64), dtype=np.float32))
+    assert NormStats.from_dict(stats.to_dict()) == stats
+    # A checkpoint from before slot normalisation carries no slot stats: its slots pass unchanged.
+    legacy = {k: v for k, v in stats.to_dict().items() if not k.startswith("slot_")}
+    np.testing.assert_array_equal(NormStats.from_dict(legacy).normalize_slots(raw[:2].astype(np.float32)),
+                                  raw[:2].astype(np.float32))
 
 
 def test_slot_cache_resolution_and_checks(tmp_path: Path) -> None:

@@ -49,8 +49,9 @@ def test_a_tiny_run_lowers_the_validation_loss(data_dir: Path, tmp_path: Path) -
     # The freshly initialised model's validation loss, measured the same way.
     torch.manual_seed(0)
     fresh = build_predictor(TINY)
+    cache = open_slot_cache(data_dir, FAKE_HASH, 4, 128)
     stats = NormStats.from_dataset_meta(json.loads((data_dir / "meta.json").read_text()), 5)
-    val = SplitWindows(data_dir, "val", open_slot_cache(data_dir, FAKE_HASH, 4, 128)["val"], 6, 5, stats)
+    val = SplitWindows(data_dir, "val", cache["val"], 6, 5, stats.with_slot_statistics(cache["train"]))
     before = evaluate(fresh, val, 32, Distributed(0, 1, torch.device("cpu")), seed=0)[0]
     assert summary.best_val_loss < 0.7 * before
     assert summary.history[-1]["val_loss"] < summary.history[0]["val_loss"]

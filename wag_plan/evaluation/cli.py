@@ -36,6 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"planner elites (default {_DEFAULT_BUDGET.num_elites}; oracle {ORACLE_PLANNER.num_elites})")
     p.add_argument("--iterations", type=int, default=None,
                    help=f"planner iterations (default {_DEFAULT_BUDGET.iterations}; oracle {ORACLE_PLANNER.iterations})")
+    p.add_argument("--init-std", type=float, default=None,
+                   help=f"the planner's initial std over z-scored actions (default {_DEFAULT_BUDGET.init_std}, "
+                        "the published protocol's)")
     p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight)
     p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight)
     p.add_argument("--out", type=Path, default=None,
@@ -61,12 +64,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
-    if args.samples is None and args.elites is None and args.iterations is None:
+    if args.samples is None and args.elites is None and args.iterations is None and args.init_std is None:
         return None
     base = ORACLE_PLANNER if args.model == "oracle" else _DEFAULT_BUDGET
     return PlannerConfig(num_samples=args.samples or base.num_samples,
                          num_elites=args.elites or min(base.num_elites, args.samples or base.num_elites),
-                         iterations=args.iterations or base.iterations, init_std=base.init_std)
+                         iterations=args.iterations or base.iterations,
+                         init_std=base.init_std if args.init_std is None else args.init_std)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -46,7 +46,8 @@ class EncoderPredictorModel:
 
     encoder:   an ``ObjectEncoder`` (``encode(pixels=(B,H,W,3) uint8, state=(B,7)) -> (B, 4, D)``).
     predictor: a ``LatentPredictor`` (``rollout(...) -> Rollout(slots, proprio, ...)``), eval mode.
-    stats:     a ``NormStats``-like object (normalize/denormalize actions (…, 2 f) and proprio (…, 4)).
+    stats:     a ``NormStats``-like object (normalize/denormalize actions (…, 2 f), proprio (…, 4)
+               and slots (…, S, D)). Latent states hold slots in the predictor's normalised space.
     """
 
     def __init__(self, encoder: Any, predictor: Any, stats: Any, device: torch.device,
@@ -78,7 +79,7 @@ class EncoderPredictorModel:
             s = self.encoder.encode(pixels=flat_pixels[r0:r1],
                                     state=None if flat_state is None else flat_state[r0:r1])
             slots.append(s.to(self.device, torch.float32))
-        slot_t = torch.cat(slots).reshape(b, t, *slots[0].shape[1:])
+        slot_t = self.stats.normalize_slots(torch.cat(slots).reshape(b, t, *slots[0].shape[1:]))
         proprio_z = self.stats.normalize_proprio(as_tensor(proprio, self.device))
         return LatentState(slot_t, proprio_z)
 
@@ -104,8 +105,8 @@ class EncoderPredictorModel:
         return callable(getattr(self.encoder, "decode", None))
 
     def decode(self, slots: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, S, D) -> recon (B, 3, H, W) in [-1, 1], masks (B, S, H, W)."""
-        return self.encoder.decode(slots.to(self.device))
+        """(B, S, D) normalised slots -> recon (B, 3, H, W) in [-1, 1], masks (B, S, H, W)."""
+        return self.encoder.decode(self.stats.denormalize_slots(slots.to(self.device)))
 
     def slot_graph(self, slots: Tensor) -> Tensor:
         """Neighbour lists (B, S, K) of the latent KNN graph over the slots of one step.

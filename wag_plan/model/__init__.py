@@ -9,7 +9,7 @@ Planner usage::
     cost = ((out.slots[:, -1] - goal_slots) ** 2).mean((-1, -2)) \\
         + w * ((out.proprio[:, -1] - goal_proprio) ** 2).mean(-1)
 
-Proprio and actions are z-scored with ``loaded.stats`` (``normalize_proprio``,
+Slots, proprio and actions are normalised with ``loaded.stats`` (``normalize_slots``, ``normalize_proprio``,
 ``normalize_actions``, ``denormalize_actions``).
 """
 

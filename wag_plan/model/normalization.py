@@ -1,13 +1,24 @@
-"""z-scoring of proprio and action blocks with the dataset's train-split statistics.
+"""Normalisation of slots, proprio and action blocks with the train split's statistics.
 
 The dataset's ``meta.json`` holds per-env-step action stats (2-d); an action
 block is ``frameskip`` env actions laid out step-major, so its 10-d stats are
 the 2-d ones tiled ``frameskip`` times.
+
+Slots are centred per slot and dimension and divided by ONE global std
+(:func:`slot_statistics`, from the slot cache). Why: the encoder's slots are a
+large constant per slot (norm ~3, its learned query) plus a small
+pose-dependent part (std ~0.08 per dimension), so raw, the pose is a faint
+ripple on the inputs and its MSE is ~100x smaller than the z-scored proprio's;
+a predictor trained on raw slots learned the proprio and predicted the block
+slot no better than its dataset mean. One global scale (not per dimension)
+keeps the encoder's own geometry: a slot that barely varies (the background)
+stays small in the loss and in the planning cost instead of having its noise
+blown up to unit variance.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -41,14 +52,36 @@ def _apply(x: ArrayLike, shift: tuple[float, ...], scale: tuple[float, ...], inv
     return (x * scale_a + shift_a if inverse else (x - shift_a) / scale_a).astype(np.float32)
 
 
+def slot_statistics(slots: np.ndarray, max_rows: int = 20_000) -> tuple[np.ndarray, float]:
+    """slots: (N, n_slots, dim), e.g. the memory-mapped train cache -> mean (n_slots, dim), global std.
+
+    Reads at most ``max_rows`` evenly spaced rows (deterministic), enough for 512
+    means and one std, without reading a 300k-row cache into memory.
+    """
+    if slots.ndim != 3 or slots.shape[0] == 0:
+        raise ValueError(f"slot statistics need slots of shape (rows > 0, n_slots, dim), got {slots.shape}")
+    step = max(1, -(-slots.shape[0] // max_rows))
+    sample = np.asarray(slots[::step], dtype=np.float64)
+    mean = sample.mean(axis=0)
+    std = float(np.sqrt(((sample - mean) ** 2).mean()))
+    return mean.astype(np.float32), std if std > _MIN_STD else 1.0
+
+
 @dataclass(frozen=True)
 class NormStats:
-    """Means and standard deviations: action blocks (2 * frameskip) and proprio (4)."""
+    """Means and standard deviations: action blocks (2 * frameskip), proprio (4) and slots.
+
+    slot_mean: n_slots * dim numbers (slot-major), or () for "not centred";
+    slot_std: one global scale. The defaults leave slots as they are (checkpoints
+    trained before slot normalisation existed).
+    """
 
     action_mean: tuple[float, ...]
     action_std: tuple[float, ...]
     proprio_mean: tuple[float, ...]
     proprio_std: tuple[float, ...]
+    slot_mean: tuple[float, ...] = ()
+    slot_std: float = 1.0
 
     @classmethod
     def from_dataset_meta(cls, meta: dict[str, Any], frameskip: int) -> NormStats:
@@ -65,14 +98,43 @@ class NormStats:
             raise ValueError(f"dataset meta.json stats lack {err}") from err
         return cls(action_mean * frameskip, _safe_std(action_std * frameskip), proprio_mean, _safe_std(proprio_std))
 
+    def with_slot_statistics(self, slots: np.ndarray) -> NormStats:
+        """These stats plus the slot mean and scale of ``slots`` (N, n_slots, dim), see :func:`slot_statistics`."""
+        mean, std = slot_statistics(slots)
+        return replace(self, slot_mean=tuple(float(v) for v in mean.reshape(-1)), slot_std=std)
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NormStats:
-        return cls(*(tuple(float(v) for v in data[name]) for name in
-                     ("action_mean", "action_std", "proprio_mean", "proprio_std")))
+        vectors = (tuple(float(v) for v in data[name]) for name in
+                   ("action_mean", "action_std", "proprio_mean", "proprio_std"))
+        return cls(*vectors, slot_mean=tuple(float(v) for v in data.get("slot_mean", ())),
+                   slot_std=float(data.get("slot_std", 1.0)))
 
-    def to_dict(self) -> dict[str, list[float]]:
+    def to_dict(self) -> dict[str, Any]:
         return {"action_mean": list(self.action_mean), "action_std": list(self.action_std),
-                "proprio_mean": list(self.proprio_mean), "proprio_std": list(self.proprio_std)}
+                "proprio_mean": list(self.proprio_mean), "proprio_std": list(self.proprio_std),
+                "slot_mean": list(self.slot_mean), "slot_std": self.slot_std}
+
+    def _slot_shift(self, x: ArrayLike) -> ArrayLike | float:
+        if not self.slot_mean:
+            return 0.0
+        n_values = x.shape[-2] * x.shape[-1]
+        if n_values != len(self.slot_mean):
+            raise ValueError(f"slots of shape (..., {x.shape[-2]}, {x.shape[-1]}) do not fit the slot statistics "
+                             f"({len(self.slot_mean)} numbers); the encoder and the predictor do not belong together")
+        if isinstance(x, Tensor):
+            return torch.tensor(self.slot_mean, dtype=x.dtype, device=x.device).reshape(x.shape[-2:])
+        return np.asarray(self.slot_mean, dtype=np.float32).reshape(x.shape[-2:])
+
+    def normalize_slots(self, slots: ArrayLike) -> ArrayLike:
+        """(..., n_slots, dim) encoder slots -> the predictor's slot space (centred, globally scaled)."""
+        out = (slots - self._slot_shift(slots)) / self.slot_std
+        return out if isinstance(out, Tensor) else out.astype(np.float32)
+
+    def denormalize_slots(self, slots: ArrayLike) -> ArrayLike:
+        """The inverse of ``normalize_slots``, e.g. before the encoder's decoder draws predicted slots."""
+        out = slots * self.slot_std + self._slot_shift(slots)
+        return out if isinstance(out, Tensor) else out.astype(np.float32)
 
     def normalize_actions(self, blocks: ArrayLike) -> ArrayLike:
         """(..., 10) relative action blocks -> z-scored."""

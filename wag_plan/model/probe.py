@@ -5,7 +5,7 @@ dataset and its slot cache), the predictor is rolled out twice: with the
 recorded action blocks and with the blocks of other windows (a fixed
 permutation). Per token it reports
 
-  pred_mse:      prediction vs the recorded future (slots: raw; proprio: z-scored),
+  pred_mse:      prediction vs the recorded future (both in the predictor's normalised space),
   copy_mse:      the last history frame held still vs the recorded future (the
                  baseline a dynamics model must beat),
   action_effect: MSE between the two rollouts (0 = the actions are ignored).

@@ -65,8 +65,8 @@ class SplitWindows:
     """All windows of one split, and batches of them as tensors.
 
     slots: the split's (N, n_slots, dim) memory-mapped slots. A window is
-    n_frames = T_h + T_p frames at ``frameskip``; proprio and action blocks are
-    z-scored with ``stats``.
+    n_frames = T_h + T_p frames at ``frameskip``; slots, proprio and action
+    blocks come normalised with ``stats``.
     """
 
     def __init__(self, data_dir: Path, split: str, slots: np.ndarray, n_frames: int, frameskip: int,
@@ -97,7 +97,7 @@ class SplitWindows:
         starts = self.starts[np.asarray(window_ids, dtype=np.int64)]
         rows = frame_rows(starts, self.n_frames, self.frameskip)  # (B, frames)
         slots = np.asarray(self.slots[rows.reshape(-1)], dtype=np.float32)
-        slots = slots.reshape(*rows.shape, *slots.shape[1:])
+        slots = self.stats.normalize_slots(slots.reshape(*rows.shape, *slots.shape[1:]))
         proprio = self.stats.normalize_proprio(np.asarray(self.proprio[rows.reshape(-1)], dtype=np.float32))
         blocks = action_blocks(self.action_rel, starts, self.n_frames, self.frameskip).astype(np.float32)
         return WindowBatch(torch.from_numpy(slots), torch.from_numpy(proprio.reshape(*rows.shape, -1)),

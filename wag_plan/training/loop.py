@@ -179,9 +179,9 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
         raise ValueError(f"--batch-size {cfg.batch_size} is the global batch; it must divide evenly over "
                          f"{ctx.world_size} processes")
     meta = read_dataset_meta(options.data_dir)
-    stats = NormStats.from_dataset_meta(meta, model_cfg.frameskip)
     encoder_hash = resolve_slots_hash(options.data_dir, options.slots_hash)
     slots = open_slot_cache(options.data_dir, encoder_hash, model_cfg.n_slots, model_cfg.slot_dim)
+    stats = NormStats.from_dataset_meta(meta, model_cfg.frameskip).with_slot_statistics(slots["train"])
     n_frames = model_cfg.history_len + model_cfg.pred_len
     train_windows = SplitWindows(options.data_dir, "train", slots["train"], n_frames, model_cfg.frameskip, stats)
     val_windows = SplitWindows(options.data_dir, "val", slots["val"], n_frames, model_cfg.frameskip, stats)
