@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.encoders.cli",
     "wag_plan.training.command",
     "wag_plan.model.probe",
+    "wag_plan.proposal.training",
     "wag_plan.evaluation.cli",
     "wag_plan.evaluation.exploitation",
     "wag_plan.reproduce",

@@ -22,6 +22,9 @@ GPU_ROLLOUT_CHUNK = 16_384
 PlannerFactory = Callable[[int], Any]
 """seed -> a fresh ``planners`` optimiser."""
 
+Proposal = Callable[[LatentState, LatentState], Tensor]
+"""(last observed latents (n, ...), goal latents (n, ...)) -> z-scored action blocks (n, H, 2 f)."""
+
 
 def plan_seed(seed: int, plan_index: int) -> int:
     """One independent planner seed per (evaluation seed, plan of the episode)."""
@@ -79,19 +82,25 @@ class LatentPlanningAgent:
     Per plan: encode the observed history and the goal once, then score all
     episodes' candidates (50 episodes x 300 samples = 15,000 per CEM iteration)
     in one cost call per iteration, with the cost of the LAST predicted step.
+
+    proposal: where the search starts (default: the zero action, the protocol's
+    init); with ``planner_factory`` None the proposal is executed as it is.
     """
 
     privileged = False
 
-    def __init__(self, model: LatentWorldModel, planner_factory: PlannerFactory, cost: LatentCost,
-                 protocol: ProtocolConfig, runtime: RuntimeConfig = RuntimeConfig(), name: str = "latent") -> None:
+    def __init__(self, model: LatentWorldModel, planner_factory: PlannerFactory | None, cost: LatentCost,
+                 protocol: ProtocolConfig, runtime: RuntimeConfig = RuntimeConfig(), name: str = "latent",
+                 proposal: Proposal | None = None) -> None:
+        if planner_factory is None and proposal is None:
+            raise ValueError("an agent without a planner needs a proposal to execute")
         if model.frameskip != protocol.frameskip:
             raise ValueError(f"the model was trained at frameskip {model.frameskip}, the protocol uses "
                              f"{protocol.frameskip}")
         if model.history_len > protocol.history_len:
             raise ValueError(f"the model needs {model.history_len} history frames, the protocol gives "
                              f"{protocol.history_len}")
-        self.model, self.planner_factory, self.cost = model, planner_factory, cost
+        self.model, self.planner_factory, self.cost, self.proposal = model, planner_factory, cost, proposal
         self.protocol, self.runtime, self.name = protocol, runtime, name
         self.observes_state = bool(model.observes_state)
         self.seed = 0
@@ -159,9 +168,15 @@ class LatentPlanningAgent:
         proto = self.protocol
         with torch.inference_mode():
             history, hist_actions, goal = self._encode(request)
-            planner = self.planner_factory(plan_seed(self.seed, plan_index))
-            init = torch.zeros(request.n, proto.horizon, proto.action_dim, device=self.model.device)
-            plan = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
-                                    problem_ids=[int(i) for i in request.problem_ids])
-            actions = self.model.denormalize_actions(plan.actions)  # (n, H, f, 2)
+            if self.proposal is None:
+                init = torch.zeros(request.n, proto.horizon, proto.action_dim, device=self.model.device)
+            else:
+                init = self.proposal(history.take_time(-1), goal).to(self.model.device, torch.float32)
+            if self.planner_factory is None:
+                chosen = init
+            else:
+                planner = self.planner_factory(plan_seed(self.seed, plan_index))
+                chosen = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
+                                          problem_ids=[int(i) for i in request.problem_ids]).actions
+            actions = self.model.denormalize_actions(chosen)  # (n, H, f, 2)
         return actions.reshape(request.n, proto.horizon * proto.frameskip, 2)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig,
-                                        PlannerConfig, ProtocolConfig, RuntimeConfig)
+from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, PROPOSAL_CEM_PLANNER,
+                                        LatentCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
@@ -26,8 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes-file", type=Path, default=None, help="episode bundle (default: CHECKPOINT/episodes.npz)")
     p.add_argument("--episodes", type=int, default=_DEFAULT_PROTOCOL.episodes_per_seed, help="episodes per seed")
     p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
-                   help="cem | mppi | icem | shooting (random shooting), or the model-free lower bounds "
-                        "random (random actions) and noop (zero relative actions)")
+                   help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
+                        "checkpoint's proposal policy, std 0.5) | policy (the proposal policy's actions, no "
+                        "search); or the model-free lower bounds random (random actions) and noop (zero "
+                        "relative actions)")
     p.add_argument("--model", choices=MODEL_NAMES, default="wag",
                    help="wag | cjepa (latent world models) | oracle (the true simulator, privileged)")
     p.add_argument("--samples", type=int, default=None,
@@ -66,7 +68,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
     if args.samples is None and args.elites is None and args.iterations is None and args.init_std is None:
         return None
-    base = ORACLE_PLANNER if args.model == "oracle" else _DEFAULT_BUDGET
+    base = ORACLE_PLANNER if args.model == "oracle" else (
+        PROPOSAL_CEM_PLANNER if args.planner == "cem-policy" else _DEFAULT_BUDGET)
     return PlannerConfig(num_samples=args.samples or base.num_samples,
                          num_elites=args.elites or min(base.num_elites, args.samples or base.num_elites),
                          iterations=args.iterations or base.iterations,

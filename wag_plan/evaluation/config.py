@@ -13,10 +13,13 @@ from typing import Any
 
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
-PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "random", "noop")
+PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-policy", "policy", "random", "noop")
 MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle")
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
+# Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):
+# "policy" executes its proposal as it is; "cem-policy" starts CEM from it.
+PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "policy")
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,11 @@ class PlannerConfig:
 # plans would take hours, so the oracle runs with a smaller, stated budget.
 ORACLE_PLANNER = PlannerConfig(num_samples=100, num_elites=10, iterations=10)
 
+# CEM seeded by the proposal policy searches a narrower neighbourhood of it (the policy's
+# validation error is ~0.6 std per z-scored action), so that the search stays where the
+# world model was trained; same samples, elites and iterations as the protocol.
+PROPOSAL_CEM_PLANNER = PlannerConfig(init_std=0.5)
+
 
 @dataclass(frozen=True)
 class LatentCostConfig:
@@ -130,5 +138,5 @@ def config_dict(*configs: Any) -> dict[str, Any]:
     return {type(c).__name__: dataclasses.asdict(c) for c in configs}
 
 
-__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "LatentCostConfig", "OracleCostConfig",
+__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "LatentCostConfig", "OracleCostConfig",
            "RuntimeConfig", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]

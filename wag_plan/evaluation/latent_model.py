@@ -7,6 +7,8 @@ Checkpoint directory layout read by :func:`load_latent_model`::
       wag.pt         the WaG predictor  (``kind="predictor"``, config.predictor = "wag")
       cjepa.pt       the C-JEPA predictor (config.predictor = "cjepa"), for ``--model cjepa``
       episodes.npz   the evaluation episodes (``wag-plan export-episodes``)
+      proposal.pt    optional: the proposal policy (``wag-plan train-proposal``) for
+                     ``--planner policy | cem-policy``
 
 The predictor must have been trained on the slots of exactly this encoder
 (its ``encoder_hash``), or planning would compare latents from two spaces.
@@ -28,6 +30,7 @@ from wag_plan.evaluation.protocol import LatentState
 ENCODER_FILE = "encoder.pt"
 BUNDLE_FILE = "episodes.npz"
 PREDICTOR_FILES = {"wag": "wag.pt", "cjepa": "cjepa.pt"}
+PROPOSAL_FILE = "proposal.pt"
 STATE_ENCODER_KIND = "state_encoder"
 
 
@@ -147,3 +150,45 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
         raise ValueError(f"mismatched checkpoint: {PREDICTOR_FILES[model]} was trained on the slots of encoder "
                          f"{loaded.encoder_hash}, but {ENCODER_FILE} is encoder {encoder.encoder_hash()}")
     return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk)
+
+
+class PolicyProposal:
+    """The proposal policy as the agent's ``proposal``: latents in, z-scored action blocks out.
+
+    Its slot and proprio statistics must be the predictor's, or it would read the
+    planner's latents in another scale; both are computed the same way from the
+    same slot cache, so a mismatch means files from two runs.
+    """
+
+    def __init__(self, policy: Any, horizon: int, action_dim: int) -> None:
+        c = policy.config
+        if (c.horizon, c.action_dim) != (horizon, action_dim):
+            raise ValueError(f"the proposal policy proposes {c.horizon} blocks of {c.action_dim}, the planner "
+                             f"needs {horizon} of {action_dim}")
+        self.policy = policy
+
+    def __call__(self, current: LatentState, goal: LatentState) -> Tensor:
+        return self.policy(current.slots, current.proprio, goal.slots, goal.proprio)
+
+
+def load_proposal_for(checkpoint_dir: str | os.PathLike, model: EncoderPredictorModel, horizon: int,
+                      device: torch.device) -> PolicyProposal:
+    """``CHECKPOINT/proposal.pt``, checked against the encoder and the predictor's statistics."""
+    from wag_plan.proposal import load_proposal
+
+    path = Path(checkpoint_dir) / PROPOSAL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: --planner policy / cem-policy need the proposal policy "
+                                f"(train it with `wag-plan train-proposal --data DIR --out RUN` and copy "
+                                f"RUN/best.pt to {path})")
+    loaded = load_proposal(path, device=device)
+    if loaded.encoder_hash != model.encoder.encoder_hash():
+        raise ValueError(f"mismatched checkpoint: {PROPOSAL_FILE} was trained on the slots of encoder "
+                         f"{loaded.encoder_hash}, but {ENCODER_FILE} is encoder {model.encoder.encoder_hash()}")
+    ours, theirs = loaded.stats, model.stats
+    if not (np.allclose(ours.slot_mean, theirs.slot_mean, atol=1e-6) and
+            np.isclose(ours.slot_std, theirs.slot_std) and
+            np.allclose(ours.proprio_mean + ours.proprio_std, theirs.proprio_mean + theirs.proprio_std)):
+        raise ValueError(f"mismatched checkpoint: {PROPOSAL_FILE} normalises latents differently from the "
+                         "predictor (trained on another dataset or slot cache)")
+    return PolicyProposal(loaded.policy, horizon, model.action_dim)

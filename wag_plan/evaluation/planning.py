@@ -7,7 +7,8 @@ from typing import Any
 from wag_plan.evaluation.config import PlannerConfig
 
 # --planner name -> class name in the planners package.
-_PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting"}
+_PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting",
+                    "cem-policy": "CEM"}
 
 
 def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
@@ -28,7 +29,7 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     if cls is None:
         raise ValueError(f"planners has no {_PLANNER_CLASSES[name]} (yet)")
     c = config
-    if name in ("cem", "icem"):
+    if name in ("cem", "icem", "cem-policy"):
         return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
                    init_std=c.init_std, seed=seed)
     if name == "mppi":

@@ -13,12 +13,12 @@ import torch
 
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES,
-                                        LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
-                                        RuntimeConfig)
+                                        PROPOSAL_CEM_PLANNER, PROPOSAL_PLANNERS, LatentCostConfig,
+                                        OracleCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
-from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, load_latent_model,
-                                              resolve_device)
+from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
+                                              load_latent_model, load_proposal_for, resolve_device)
 from wag_plan.evaluation.loop import run_seed
 from wag_plan.evaluation.oracle import OracleAgent
 from wag_plan.evaluation.planning import make_planner
@@ -95,13 +95,23 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         header.update(model="none", planner_budget="none", observation="none",
                       random_actions={"mean": mean.tolist(), "std": std.tolist()})
         return RandomAgent(protocol, mean, std), header, digests
-    budget = opts.planner_config or (ORACLE_PLANNER if opts.model == "oracle" else PlannerConfig())
-    header.update(planner_budget=budget.label(), planner_config=dataclasses.asdict(budget))
+    if opts.planner in PROPOSAL_PLANNERS and opts.model == "oracle":
+        raise ValueError(f"--planner {opts.planner} plans with a latent world model's proposal policy; "
+                         "the oracle has none (use --planner cem)")
+    default_budget = {"oracle": ORACLE_PLANNER}.get(opts.model, PlannerConfig())
+    if opts.planner == "cem-policy":
+        default_budget = PROPOSAL_CEM_PLANNER
+    budget = opts.planner_config or default_budget
+    if opts.planner == "policy":
+        header.update(planner_budget="none (the proposal policy's actions, no search)")
+    else:
+        header.update(planner_budget=budget.label(), planner_config=dataclasses.asdict(budget))
 
     def factory(seed: int) -> Any:
         return make_planner(opts.planner, budget, seed)
 
-    make_planner(opts.planner, budget, 0)  # fail now, not after the first seed, on a bad name
+    if opts.planner != "policy":
+        make_planner(opts.planner, budget, 0)  # fail now, not after the first seed, on a bad name
     if opts.model == "oracle":
         mean, std = _action_stats(bundle)
         header.update(model="oracle", observation="simulator (privileged baseline)",
@@ -124,7 +134,12 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
     header.update(model=opts.model, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
                   cost=dataclasses.asdict(opts.cost), device=str(device),
                   encoder_kind=getattr(model.encoder, "kind", None))
-    agent = LatentPlanningAgent(model, factory, LatentCost(opts.cost), protocol, opts.runtime, name=opts.model)
+    proposal = None
+    if opts.planner in PROPOSAL_PLANNERS:
+        proposal = load_proposal_for(root, model, protocol.horizon, device)
+        digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
+    agent = LatentPlanningAgent(model, None if opts.planner == "policy" else factory, LatentCost(opts.cost),
+                                protocol, opts.runtime, name=opts.model, proposal=proposal)
     return agent, header, digests
 
 

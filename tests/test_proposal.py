@@ -1,0 +1,160 @@
+"""The proposal policy: training, resume, checkpoints, and the planners that use it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from test_train_data import make_fake_dataset
+from wag_plan.cli import main
+from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal, proposal_checkpoint
+from wag_plan.proposal.training import ProposalTrainConfig, train_proposal
+
+TINY = ProposalConfig(width=32, hidden_layers=1)
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fake_dataset(tmp_path_factory.mktemp("fake") / "data")
+
+
+def test_policy_shapes_and_bad_input() -> None:
+    policy = ProposalPolicy(TINY)
+    slots, proprio = torch.randn(3, 4, 128), torch.randn(3, 4)
+    assert policy(slots, proprio, slots, proprio).shape == (3, 5, 10)
+    with pytest.raises(ValueError, match=r"slots must be \(batch, 4, 128\)"):
+        policy(torch.randn(3, 4, 64), proprio, slots, proprio)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        ProposalConfig(horizon=0)
+
+
+def test_training_learns_resumes_exactly_and_refuses_a_second_run(data_dir: Path, tmp_path: Path) -> None:
+    cfg = ProposalTrainConfig(epochs=3, batch_size=32, lr=3e-3)
+    straight = train_proposal(data_dir, tmp_path / "straight", cfg, TINY, progress=False)
+    losses = [row["train_loss"] for row in straight["history"]]
+    assert losses[-1] < losses[0]
+    train_proposal(data_dir, tmp_path / "split", ProposalTrainConfig(epochs=2, batch_size=32, lr=3e-3), TINY,
+                   progress=False)
+    resumed = train_proposal(data_dir, tmp_path / "split", cfg, TINY, resume=True, progress=False)
+    assert [r["val_loss"] for r in resumed["history"]] == [r["val_loss"] for r in straight["history"]]
+    with pytest.raises(ValueError, match="already holds a run"):
+        train_proposal(data_dir, tmp_path / "split", cfg, TINY, progress=False)
+    loaded = load_proposal(tmp_path / "straight" / "best.pt", requested=TINY)
+    assert loaded.epoch == straight["best_epoch"] and not loaded.policy.training
+    assert loaded.stats.slot_mean  # it normalises slots as the predictor does
+    with pytest.raises(ValueError, match="different config"):
+        load_proposal(tmp_path / "straight" / "best.pt", requested=ProposalConfig(width=64, hidden_layers=1))
+    log = json.loads((tmp_path / "straight" / "log.json").read_text())
+    assert log["val_loss_of_zero_actions"] > 0 and len(log["epochs"]) == 3
+
+
+def test_cli_prints_a_summary(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["train-proposal", "--data", str(data_dir), "--out", str(tmp_path / "p"), "--epochs", "1",
+                 "--batch-size", "32", "--width", "16", "--hidden-layers", "1", "--device", "cpu",
+                 "--no-progress"]) == 0
+    assert "summary: proposal policy best val" in capsys.readouterr().out
+    assert (tmp_path / "p" / "best.pt").is_file()
+
+
+# --- the planners that read it -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The evaluation's tiny checkpoint (state encoder, untrained WaG) plus an untrained proposal."""
+    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+    from wag_plan.evaluation.testing import write_tiny_checkpoint
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.model import load_predictor
+
+    data = write_scripted_dataset(tmp_path_factory.mktemp("data"),
+                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))
+    root = write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt"), data, models=("wag",))
+    wag = load_predictor(root / "wag.pt")
+    torch.manual_seed(0)
+    save_torch_atomic(root / "proposal.pt", proposal_checkpoint(ProposalPolicy(TINY), wag.stats, wag.encoder_hash,
+                                                                epoch=0, val_loss=1.0))
+    return root
+
+
+FAST = ["--seeds", "0", "--episodes", "3", "--device", "cpu", "--threads", "1", "--no-progress"]
+
+
+def test_policy_and_cem_policy_planners_run_and_are_deterministic(checkpoint: Path, tmp_path: Path) -> None:
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "policy", "--out",
+                 str(tmp_path / "a"), *FAST]) == 0
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "policy", "--out",
+                 str(tmp_path / "b"), *FAST]) == 0
+    a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in "ab")
+    assert a["records"] == b["records"] and a["planner"] == "policy"
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "cem-policy", "--samples", "8",
+                 "--elites", "2", "--iterations", "2", "--out", str(tmp_path / "c"), *FAST]) == 0
+    c = json.loads((tmp_path / "c" / "results.json").read_text())
+    assert c["planner_budget"] == "8/2/2" and c["planner_config"]["init_std"] == 0.5
+
+
+def test_proposal_planners_refuse_a_missing_or_foreign_policy(checkpoint: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture) -> None:
+    bare = tmp_path / "bare"
+    shutil.copytree(checkpoint, bare)
+    (bare / "proposal.pt").unlink()
+    assert main(["evaluate", "--checkpoint", str(bare), "--planner", "policy", *FAST]) == 2
+    assert "train-proposal" in capsys.readouterr().err
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.model import load_predictor
+
+    stats = load_predictor(checkpoint / "wag.pt").stats
+    save_torch_atomic(bare / "proposal.pt", proposal_checkpoint(ProposalPolicy(TINY), stats, "anotherencoder", 0, 1.0))
+    assert main(["evaluate", "--checkpoint", str(bare), "--planner", "policy", *FAST]) == 2
+    assert "mismatched checkpoint" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "policy", "--model", "oracle", *FAST]) == 2
+    assert "oracle has none" in capsys.readouterr().err
+
+
+def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
+    from wag_plan.evaluation.agents import LatentPlanningAgent
+    from wag_plan.evaluation.config import ProtocolConfig
+    from wag_plan.evaluation.costs import LatentCost
+    from wag_plan.evaluation.protocol import PlanRequest
+    from wag_plan.evaluation.testing import KinematicStubModel
+
+    seen = []
+
+    def proposal(current, goal):
+        seen.append((current, goal))
+        return torch.zeros(current.slots.shape[0], 5, 10)
+
+    protocol = ProtocolConfig()
+    model = KinematicStubModel()
+    agent = LatentPlanningAgent(model, None, LatentCost(), protocol, proposal=proposal)
+    rng = np.random.default_rng(0)
+    state = rng.uniform(100, 400, (2, 3, 7)).astype(np.float32)
+    goal_state = rng.uniform(100, 400, (2, 7)).astype(np.float32)
+    request = PlanRequest(history_pixels=np.zeros((2, 3, 8, 8, 3), np.uint8), history_proprio=state[..., :4],
+                          history_actions=np.zeros((2, 2, 5, 2), np.float32),
+                          goal_pixels=np.zeros((2, 8, 8, 3), np.uint8), goal_proprio=goal_state[:, :4],
+                          problem_ids=np.arange(2), steps_left=np.full(2, 50), history_state=state,
+                          goal_state=goal_state)
+    actions = agent.plan(request, 0)
+    assert actions.shape == (2, 25, 2)
+    (current, goal), = seen
+    history = model.encode(request.history_pixels, request.history_proprio, request.history_state)
+    torch.testing.assert_close(current.slots, history.slots[:, -1])
+    expected_goal = model.encode(request.goal_pixels[:, None], request.goal_proprio[:, None],
+                                 request.goal_state[:, None])
+    torch.testing.assert_close(goal.slots, expected_goal.slots[:, 0])
+    with pytest.raises(ValueError, match="needs a proposal"):
+        LatentPlanningAgent(model, None, LatentCost(), protocol)

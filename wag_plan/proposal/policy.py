@@ -1,0 +1,130 @@
+"""A goal-conditioned proposal policy: (current latents, goal latents) -> an action sequence.
+
+Trained by regression on the dataset with hindsight goals (the frame
+``horizon * frameskip`` env steps later in the same trajectory is the goal, the
+recorded action blocks between them the target), it proposes the kind of
+purposeful push the data contains. A planner seeded with it searches around
+in-distribution actions, where the world model was trained, instead of
+wherever the model happens to be wrong (see ``wag-plan check-exploitation``),
+as TD-MPC2 seeds its planner with policy samples.
+
+It reads only what the planner is given: the last observed frame's latents and
+the goal's (slots normalised with the predictor's statistics, z-scored proprio).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from wag_plan.atomic_io import check_config_matches, load_torch_checked
+from wag_plan.model.normalization import NormStats
+
+PROPOSAL_KIND = "proposal_policy"
+
+
+@dataclass(frozen=True)
+class ProposalConfig:
+    """Shapes and size of the policy MLP.
+
+    horizon blocks of ``action_dim`` z-scored actions (the planner's 5 blocks of
+    5 relative actions), from ``n_slots`` x ``slot_dim`` slots and ``proprio_dim``
+    proprio of the current frame and of the goal.
+    """
+
+    n_slots: int = 4
+    slot_dim: int = 128
+    proprio_dim: int = 4
+    horizon: int = 5
+    frameskip: int = 5
+    width: int = 512
+    hidden_layers: int = 2
+
+    def __post_init__(self) -> None:
+        for name, value in dataclasses.asdict(self).items():
+            if value < 1:
+                raise ValueError(f"ProposalConfig.{name} must be >= 1, got {value}")
+
+    @property
+    def action_dim(self) -> int:
+        return 2 * self.frameskip
+
+    @property
+    def goal_offset(self) -> int:
+        """Env steps from the current frame to the (hindsight) goal."""
+        return self.horizon * self.frameskip
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class ProposalPolicy(nn.Module):
+    """MLP over [s, g - s, p, g_p - p] (flattened) -> (batch, horizon, action_dim) z-scored blocks."""
+
+    def __init__(self, config: ProposalConfig = ProposalConfig()) -> None:
+        super().__init__()
+        self.config = c = config
+        n_in = 2 * (c.n_slots * c.slot_dim + c.proprio_dim)
+        layers: list[nn.Module] = [nn.LayerNorm(n_in)]
+        for _ in range(c.hidden_layers):
+            layers += [nn.Linear(n_in, c.width), nn.GELU()]
+            n_in = c.width
+        layers.append(nn.Linear(n_in, c.horizon * c.action_dim))
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, slots: Tensor, proprio: Tensor, goal_slots: Tensor, goal_proprio: Tensor) -> Tensor:
+        """slots, goal_slots: (batch, n_slots, slot_dim) normalised; proprio, goal_proprio: (batch, 4)
+        z-scored -> actions (batch, horizon, action_dim), z-scored."""
+        c = self.config
+        expected = (c.n_slots, c.slot_dim)
+        if tuple(slots.shape[1:]) != expected or tuple(goal_slots.shape[1:]) != expected:
+            raise ValueError(f"slots must be (batch, {c.n_slots}, {c.slot_dim}), got {tuple(slots.shape)} and "
+                             f"{tuple(goal_slots.shape)}")
+        flat, goal = slots.flatten(1), goal_slots.flatten(1)
+        features = torch.cat([flat, goal - flat, proprio, goal_proprio - proprio], dim=-1)
+        return self.mlp(features).reshape(-1, c.horizon, c.action_dim)
+
+
+@dataclass(frozen=True)
+class LoadedProposal:
+    policy: ProposalPolicy
+    stats: NormStats
+    encoder_hash: str
+    epoch: int
+    val_loss: float
+
+
+def proposal_checkpoint(policy: ProposalPolicy, stats: NormStats, encoder_hash: str, epoch: int, val_loss: float,
+                        training: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A ``weights_only``-loadable dict; ``training`` (optimizer, history) only in last.pt."""
+    out = {"kind": PROPOSAL_KIND, "config": policy.config.to_dict(), "norm_stats": stats.to_dict(),
+           "encoder_hash": encoder_hash, "epoch": int(epoch), "val_loss": float(val_loss),
+           "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()}}
+    if training is not None:
+        out["training"] = training
+    return out
+
+
+def load_proposal(path: str | os.PathLike, device: torch.device | str = "cpu",
+                  requested: ProposalConfig | None = None) -> LoadedProposal:
+    """The policy in eval mode; a config other than ``requested`` is refused with both shown."""
+    checkpoint = load_torch_checked(path, PROPOSAL_KIND)
+    saved = checkpoint.get("config")
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: proposal checkpoint without a config")
+    if requested is not None:
+        check_config_matches(path, saved, requested.to_dict())
+    try:
+        config = ProposalConfig(**saved)
+        policy = ProposalPolicy(config)
+        policy.load_state_dict(checkpoint["state_dict"])
+    except (TypeError, KeyError, RuntimeError) as err:
+        raise ValueError(f"{path}: the checkpoint does not fit a ProposalPolicy: {err}") from err
+    policy.to(device).eval()
+    return LoadedProposal(policy, NormStats.from_dict(checkpoint["norm_stats"]), str(checkpoint["encoder_hash"]),
+                          int(checkpoint["epoch"]), float(checkpoint["val_loss"]))
