@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 TINY = ["--episodes", "3", "--val-episodes", "2", "--episode-steps", "60", "--encoder-kind", "state",
-        "--predictor-epochs", "1", "--predictor-batch-size", "16", "--eval-seeds", "0", "--eval-episodes", "2",
+        "--predictor-epochs", "1", "--predictor-batch-size", "16", "--proposal-epochs", "1", "--eval-seeds", "0", "--eval-episodes", "2",
         "--eval-samples", "20", "--eval-iterations", "2", "--device", "cpu", "--workers", "1"]
 
 
@@ -25,13 +25,18 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stderr[-3000:]
 
     ckpt = out / "checkpoint"
-    assert {p.name for p in ckpt.iterdir()} >= {"encoder.pt", "wag.pt", "episodes.npz", "provenance.json"}
+    assert {p.name for p in ckpt.iterdir()} >= {"encoder.pt", "wag.pt", "proposal.pt", "episodes.npz",
+                                                "provenance.json"}
     provenance = json.loads((ckpt / "provenance.json").read_text())
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
-    assert set(provenance["stages"]) >= {"collect", "train-encoder", "encode", "train", "evaluate"}
+    assert set(provenance["stages"]) >= {"collect", "train-encoder", "encode", "train", "train-proposal",
+                                           "evaluate", "evaluate-cem-policy", "evaluate-policy"}
     assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
     assert provenance["dataset"]["stats"]["episodes"] == 5
     assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
+    assert provenance["evaluate_policy"]["planner"] == "policy"
+    assert provenance["evaluate_cem_policy"]["planner"] == "cem-policy"
+    assert provenance["predictor"]["training_log"]["predictor_config"]["pred_len"] == 5
     assert provenance["versions"]["torch"] == torch.__version__
     # The shipped files load with weights_only=True.
     torch.load(ckpt / "wag.pt", weights_only=True)
@@ -39,4 +44,4 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     # A second run finds every stage done and re-runs none of them.
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count("done earlier, skipped") == 8
+    assert second.stdout.count("done earlier, skipped") == 11

@@ -2,8 +2,16 @@
 
 Stages run in order, each one an ordinary ``wag-plan`` command (so every
 figure can be rerun by hand): collect, data-stats, train-encoder,
-encoder-report, encode, train, export-episodes, then the checkpoint folder is
-assembled, evaluated, and its ``provenance.json`` written.
+encoder-report, encode, train, train-proposal, export-episodes, then the
+checkpoint folder is assembled and evaluated three ways (the published CEM
+protocol, the headline; CEM started from the proposal policy; the proposal
+policy alone), and its ``provenance.json`` written.
+
+Two predictor settings differ from the paper's PushT table, both measured
+(README, World model): T_p = 5 (the planning horizon; with the paper's 3 the
+rollout past step 3 is untrained and the planner exploits it) and
+``--action-edges all`` (with the paper's pure KNN graph the slots rarely pick
+the action token, and val loss is twice as high).
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
 its command line and wall time). Rerunning the same command skips finished
@@ -43,6 +51,9 @@ class ReproduceConfig:
     predictor_epochs: int = 30
     predictor_batch_size: int = 256
     predictor_minutes: float = 35.0
+    pred_len: int = 5
+    action_edges: str = "all"
+    proposal_epochs: int = 10
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     eval_episodes: int = 50
     # None keeps the protocol's CEM budget (300 / 30 / 30); smaller values are for quick tests.
@@ -83,6 +94,9 @@ def _paths(out: Path) -> dict[str, Path]:
         "data": out / "data",
         "encoder": out / "encoder.pt",
         "predictor_run": out / "predictor",
+        "proposal_run": out / "proposal",
+        "eval_cem_policy": out / "eval-cem-policy",
+        "eval_policy": out / "eval-policy",
         "checkpoint": out / "checkpoint",
         "eval": out / "eval",
         "data_stats": out / "data_stats.json",
@@ -120,12 +134,26 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--out", str(p["predictor_run"]), "--epochs", str(cfg.predictor_epochs),
                         "--batch-size", str(cfg.predictor_batch_size),
                         "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
-                        "--seed", str(cfg.seed), "--no-progress"], "--resume", p["predictor_run"] / "last.pt"),
+                        "--seed", str(cfg.seed), "--pred-len", str(cfg.pred_len), "--no-progress",
+                        *(["--action-edges", cfg.action_edges] if cfg.predictor == "wag" else [])],
+              "--resume", p["predictor_run"] / "last.pt"),
+        Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
+                                 "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
+                                 "--device", cfg.device,
+                                 "--seed", str(cfg.seed), "--no-progress"],
+              "--resume", p["proposal_run"] / "last.pt"),
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None),
         Stage("evaluate", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
                            "--episodes", str(cfg.eval_episodes), "--out", str(p["eval"]), "--device", cfg.device,
                            "--no-progress", *budget], None),
+        Stage("evaluate-cem-policy", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model",
+                                      cfg.predictor, "--planner", "cem-policy", "--episodes", str(cfg.eval_episodes),
+                                      "--out", str(p["eval_cem_policy"]), "--device", cfg.device, "--no-progress",
+                                      *budget], None),
+        Stage("evaluate-policy", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model",
+                                  cfg.predictor, "--planner", "policy", "--episodes", str(cfg.eval_episodes),
+                                  "--out", str(p["eval_policy"]), "--device", cfg.device, "--no-progress"], None),
     ]
 
 
@@ -146,11 +174,13 @@ def _run_stage(stage: Stage, log: StageLog) -> None:
 
 
 def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
-    """Copy the encoder and the best predictor into OUT/checkpoint (episodes are exported there)."""
+    """Copy the encoder, the best predictor and the best proposal policy into OUT/checkpoint
+    (episodes are exported there)."""
     p = _paths(out)
     ckpt = p["checkpoint"]
     ckpt.mkdir(parents=True, exist_ok=True)
-    for src, name in ((p["encoder"], "encoder.pt"), (p["predictor_run"] / "best.pt", f"{cfg.predictor}.pt")):
+    for src, name in ((p["encoder"], "encoder.pt"), (p["predictor_run"] / "best.pt", f"{cfg.predictor}.pt"),
+                      (p["proposal_run"] / "best.pt", "proposal.pt")):
         tmp = ckpt / f".{name}.tmp"
         shutil.copyfile(src, tmp)
         tmp.replace(ckpt / name)
@@ -178,6 +208,10 @@ def _read_json(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def _summary(results: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in results.items() if k not in ("episodes", "records")}
+
+
 def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: list[str]) -> Path:
     """OUT/checkpoint/provenance.json from the stage log and the stages' own JSON outputs."""
     p = _paths(out)
@@ -193,7 +227,10 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
                     "stats": _read_json(p["data_stats"])},
         "encoder": {"kind": cfg.encoder_kind, "metrics": _read_json(p["encoder_report"])},
         "predictor": {"kind": cfg.predictor, "training_log": train_log},
-        "evaluate": {k: v for k, v in results.items() if k not in ("episodes", "records")},
+        "proposal": {"training_log": _read_json(p["proposal_run"] / "log.json")},
+        "evaluate": _summary(results),
+        "evaluate_cem_policy": _summary(_read_json(p["eval_cem_policy"] / "results.json") or {}),
+        "evaluate_policy": _summary(_read_json(p["eval_policy"] / "results.json") or {}),
     }
     path = p["checkpoint"] / "provenance.json"
     write_json_atomic(path, provenance)
@@ -237,6 +274,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--predictor-epochs", type=int, default=defaults.predictor_epochs)
     p.add_argument("--predictor-batch-size", type=int, default=defaults.predictor_batch_size)
     p.add_argument("--predictor-minutes", type=float, default=defaults.predictor_minutes)
+    p.add_argument("--pred-len", type=int, default=defaults.pred_len, help="T_p of the predictor (paper: 3)")
+    p.add_argument("--action-edges", choices=("graph", "all"), default=defaults.action_edges,
+                   help="WaG's action edges (paper: graph)")
+    p.add_argument("--proposal-epochs", type=int, default=defaults.proposal_epochs)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
     p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
     p.add_argument("--eval-samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
@@ -252,6 +293,8 @@ def _main(args: argparse.Namespace) -> int:
                           encoder_minutes=args.encoder_minutes, predictor=args.predictor,
                           predictor_epochs=args.predictor_epochs,
                           predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
+                          pred_len=args.pred_len, action_edges=args.action_edges,
+                          proposal_epochs=args.proposal_epochs,
                           eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                           eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
                           device=args.device)

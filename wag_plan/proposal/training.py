@@ -27,7 +27,7 @@ from wag_plan.training.distributed import epoch_batches, validation_batches
 
 @dataclass(frozen=True)
 class ProposalTrainConfig:
-    epochs: int = 20
+    epochs: int = 10
     batch_size: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-4
