@@ -158,10 +158,15 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
 
     out = tmp_path / "exploit.json"
     assert main(["check-exploitation", "--checkpoint", str(checkpoint), "--seed", "0", "--episodes", "3",
-                 "--samples", "8", "--elites", "2", "--iterations", "2", "--json", str(out)]) == 0
+                 "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "4",
+                 "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert "summary: seed 0" in capsys.readouterr().out
     assert 1 <= result["episodes"] == len(result["records"]) <= 3  # episodes solved at step 0 have no plan
     for row in result["records"]:
         assert all(np.isfinite(row[k]) for k in ("cost_plan", "cost_recorded", "cost_zero"))
     assert 0.0 <= result["plan_beats_recorded"] <= 1.0
+    ranking = result["ranking"]
+    assert ranking["candidates"] == 4 and -1.0 <= ranking["spearman"] <= 1.0
+    assert ranking["true_cost_best"] <= min(ranking["true_cost_mean"], ranking["true_cost_plan"])
+    assert all(row["true_cost_best"] <= row["true_cost_model_choice"] for row in result["records"])
