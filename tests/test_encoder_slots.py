@@ -15,13 +15,7 @@ from wag_plan.encoders.slot_attention import pixels_to_tensor, weights_megabytes
 from wag_plan.encoders.training import TrainConfig, train_slot_encoder
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # The machine is shared: one thread keeps these tests predictable (and no slower here).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SMALL = SlotEncoderConfig(cnn_channels=16, feat_dim=32, decoder_hidden=32)

@@ -3,7 +3,6 @@ and checkpoints."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -17,13 +16,7 @@ from wag_plan.model.tokens import action_index, proprio_index
 DIM = 16
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    # Tiny models run fastest on one thread, and a shared machine makes two threads thrash.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 TINY_WAG = dict(slot_dim=DIM, mlp_width=32, proprio_head_width=16)
 TINY_CJEPA = dict(slot_dim=DIM, depth=1, n_heads=2, mlp_width=32)
 
