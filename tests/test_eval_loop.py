@@ -147,3 +147,27 @@ def test_requests_refuse_anything_but_arrays(bundle):
         PlanRequest(**{**fields, "goal_pixels": PushTEnv()})
     with pytest.raises(TypeError):
         PrivilegedPlanRequest(**fields, sim_state=None, true_goal_state=None)
+
+
+def test_failure_classes_from_observed_states():
+    from wag_plan.evaluation.report import failure_class
+
+    goal = np.array([100.0, 100.0, 300.0, 300.0, 1.0, 0.0, 0.0])
+    start = np.array([50.0, 50.0, 250.0, 250.0, 0.5, 0.0, 0.0])
+
+    def run(final, middle=None):
+        return np.stack([start, start if middle is None else middle, final])
+
+    assert failure_class(run(goal), goal, success=True) == "success"
+    assert failure_class(run(start + [30, 0, 0.4, 0, 0.01, 0, 0]), goal, False) == "block never moved"
+    block_there = np.array([10.0, 10.0, 305.0, 300.0, 1.1, 0.0, 0.0])
+    assert failure_class(run(block_there), goal, False) == "block placed, agent off"
+    agent_there = np.array([105.0, 100.0, 260.0, 250.0, 0.5, 0.0, 0.0])
+    assert failure_class(run(agent_there), goal, False) == "agent placed, block off"
+    both_near = np.array([114.0, 100.0, 314.0, 300.0, 1.0, 0.0, 0.0])  # 14 px each
+    assert failure_class(run(np.array([115.0, 100.0, 315.0, 300.0, 1.0, 0, 0])), goal, False) == \
+        "both near, joint error too big"
+    assert failure_class(run(both_near + [0, 0, 0, 0, 1.0, 0, 0]), goal, False) == "agent placed, block off"
+    # A block pushed away and back still "moved": the whole trajectory counts, not only its end.
+    pushed_back = run(start, middle=start + [0, 0, 40.0, 0, 0, 0, 0])
+    assert failure_class(pushed_back, goal, False) == "both off"

@@ -14,7 +14,7 @@ import pytest
 from wag_plan.cli import main
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "pusht"
-FILES = ("encoder.pt", "wag.pt", "episodes.npz", "provenance.json")
+FILES = ("encoder.pt", "wag.pt", "proposal.pt", "episodes.npz", "provenance.json")
 
 
 def test_checkpoint_is_complete_and_under_30_mb() -> None:
@@ -40,9 +40,13 @@ def test_provenance_records_how_it_was_made() -> None:
     for key in ("command", "config", "stages", "versions", "dataset", "encoder", "predictor", "evaluate"):
         assert key in provenance, key
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
-    for stage in ("collect", "train-encoder", "encode", "train", "evaluate"):
+    for stage in ("collect", "train-encoder", "encode", "train", "train-proposal", "evaluate",
+                  "evaluate-cem-policy", "evaluate-policy"):
         assert provenance["stages"][stage]["status"] == "finished" and provenance["stages"][stage]["wall_s"] > 0
-    assert 0.0 <= provenance["evaluate"]["mean_success_rate"] <= 1.0
+    for run in ("evaluate", "evaluate_cem_policy", "evaluate_policy"):
+        assert 0.0 <= provenance[run]["mean_success_rate"] <= 1.0
+    # The published protocol is the headline: the default evaluate is CEM on seeds 0 1 2.
+    assert provenance["evaluate"]["planner"] == "cem" and provenance["evaluate"]["planner_budget"] == "300/30/30"
     assert provenance["encoder"]["metrics"]["fg_ari"] > 0.5
 
 
@@ -52,5 +56,7 @@ def test_a_small_evaluate_runs_on_it(tmp_path: Path) -> None:
                  "--elites", "4", "--iterations", "2", "--out", str(out), "--device", "cpu", "--no-progress"]) == 0
     results = json.loads((out / "results.json").read_text())
     assert results["seeds"][0]["episodes"] == 2 and len(results["records"]) == 2
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(CHECKPOINT), "--episodes", "2", "--planner", "policy",
+                 "--out", str(tmp_path / "policy"), "--device", "cpu", "--no-progress"]) == 0
     with pytest.raises(SystemExit):
         main(["evaluate", "--checkpoint", str(CHECKPOINT), "--planner", "nonsense"])

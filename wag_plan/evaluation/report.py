@@ -8,13 +8,43 @@ from typing import Any
 
 import numpy as np
 
-from envs.geometry import goal_errors
+from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance, goal_errors
 from wag_plan.evaluation.episodes import observation_state
 from wag_plan.evaluation.loop import SeedOutcome
 
 
 def _r(x: float, nd: int = 4) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+FAILURE_CLASSES: tuple[str, ...] = ("success", "block never moved", "block placed, agent off",
+                                     "agent placed, block off", "both near, joint error too big", "both off")
+# The block "moved" once its pose differs from the start by more than this (px / rad): sub-pixel
+# drift from contact solver noise is not a push.
+_MOVED_PX, _MOVED_RAD = 1.0, 0.02
+
+
+def failure_class(states: np.ndarray, goal: np.ndarray, success: bool) -> str:
+    """Why an episode failed, from its observed states (T+1, 7) and goal (7,): one of FAILURE_CLASSES.
+
+    The success criterion joins agent and block position errors in one 20 px norm; apart, each is
+    "placed" when within 20 px (the block also within pi/9), judged at the last step.
+    """
+    if success:
+        return FAILURE_CLASSES[0]
+    start, final = states[0], states[-1]
+    moved = np.hypot(*(states[:, 2:4] - start[2:4]).T).max() > _MOVED_PX or \
+        angle_distance(states[:, 4], start[4]).max() > _MOVED_RAD
+    if not moved:
+        return FAILURE_CLASSES[1]
+    agent_ok = float(np.hypot(*(final[0:2] - goal[0:2]))) < SUCCESS_POS_PX
+    block_ok = float(np.hypot(*(final[2:4] - goal[2:4]))) < SUCCESS_POS_PX and \
+        float(angle_distance(final[4], goal[4])) < SUCCESS_ANGLE_RAD
+    if block_ok and agent_ok:
+        return FAILURE_CLASSES[4]
+    if block_ok:
+        return FAILURE_CLASSES[2]
+    return FAILURE_CLASSES[3] if agent_ok else FAILURE_CLASSES[5]
 
 
 def episode_records(outcome: SeedOutcome) -> list[dict[str, Any]]:
@@ -33,6 +63,8 @@ def episode_records(outcome: SeedOutcome) -> list[dict[str, Any]]:
             "trivial": tr.success_step == 0, "steps": len(tr.actions),
             "final_pos_error_px": _r(tr.pos_error), "final_angle_error_rad": _r(tr.angle_error),
             "min_pos_error_px": _r(tr.min_pos_error),
+            "final_state": [_r(v) for v in np.asarray(tr.state[-1])[:5]],
+            "outcome": failure_class(np.asarray(tr.state), ep.goal_state, tr.success_step is not None),
         })
     return records
 
@@ -81,6 +113,7 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
         "plan_calls": n_calls, "episode_plans": n_plans,
         "wall_time_s": float(wall_time_s),
         "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
+        "outcomes": {name: sum(r.get("outcome") == name for r in records) for name in FAILURE_CLASSES},
         "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
                                      "plan_seconds", "episode_plans", "wall_time_s")} for s in seeds],
         "records": records,
@@ -106,6 +139,7 @@ def format_table(summary: dict[str, Any]) -> str:
         f"{_fmt(summary['goal_replay_max_deviation'], 4)} (px / rad)",
         f"seconds per plan: {summary['seconds_per_plan']:.3f} per episode "
         f"({summary['seconds_per_batched_plan']:.2f} s per batched plan call)",
+        "outcomes: " + ", ".join(f"{name} {count}" for name, count in summary.get("outcomes", {}).items()),
         f"total wall time: {summary['wall_time_s']:.1f} s",
         one_line(summary),
     ]
