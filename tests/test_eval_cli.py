@@ -167,6 +167,6 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
         assert all(np.isfinite(row[k]) for k in ("cost_plan", "cost_recorded", "cost_zero"))
     assert 0.0 <= result["plan_beats_recorded"] <= 1.0
     ranking = result["ranking"]
-    assert ranking["candidates"] == 4 and -1.0 <= ranking["spearman"] <= 1.0
+    assert ranking["candidates"] == 4 and -1.0 <= ranking["spearman"] <= 1.0 and -1.0 <= ranking["encoder_spearman"] <= 1.0
     assert ranking["true_cost_best"] <= min(ranking["true_cost_mean"], ranking["true_cost_plan"])
     assert all(row["true_cost_best"] <= row["true_cost_model_choice"] for row in result["records"])

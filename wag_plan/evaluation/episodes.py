@@ -235,6 +235,10 @@ class EvalEpisode:
     goal_deviation: float
 
 
+# Where the proprio (agent x, y, vx, vy) sits in a 7-d observation state.
+PROPRIO_FROM_STATE: tuple[int, ...] = (0, 1, 5, 6)
+
+
 def observation_state(sim_state: np.ndarray) -> np.ndarray:
     """(…, 10) snapshot -> (…, 7) observation state (angle wrapped), as the env reports it."""
     s = np.asarray(sim_state, dtype=np.float64)

@@ -29,7 +29,7 @@ import numpy as np
 from envs import PushTEnv
 from envs.geometry import goal_errors, is_goal_reached
 from wag_plan.evaluation.config import ProtocolConfig
-from wag_plan.evaluation.episodes import EvalEpisode, observation_state
+from wag_plan.evaluation.episodes import PROPRIO_FROM_STATE, EvalEpisode, observation_state
 from wag_plan.evaluation.protocol import Agent, PlanningLeakError, PlanRequest, PrivilegedPlanRequest
 
 
@@ -177,7 +177,7 @@ def build_request(traces: Sequence[EpisodeTrace], ids: Sequence[int], t: int, pr
     return PlanRequest(
         history_pixels=np.stack(hp), history_proprio=np.stack(hq).astype(np.float32),
         history_actions=np.stack(ha), goal_pixels=goal_pixels[ids_arr],
-        goal_proprio=goal_state[:, [0, 1, 5, 6]].copy(), problem_ids=ids_arr,
+        goal_proprio=goal_state[:, list(PROPRIO_FROM_STATE)].copy(), problem_ids=ids_arr,
         steps_left=np.full(len(ids), budget_left, dtype=np.int64),
         history_state=np.stack(hs).astype(np.float32) if with_state else None,
         goal_state=goal_state if with_state else None)
