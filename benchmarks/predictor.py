@@ -179,6 +179,8 @@ def main() -> int:
         f"wag_w{PAPER_MLP_WIDTH}_peak_mib": wide["peak_mib"],
         f"rollout_ms_w{PAPER_MLP_WIDTH}": rollout_ms(WagConfig(mlp_width=PAPER_MLP_WIDTH), device, args.repeats),
         "rollout_ms_slide": rollout_ms(WagConfig(beyond_horizon="slide"), device, args.repeats),
+        # The shipped checkpoint's settings (wag-plan reproduce): T_p 5, action edges to all nodes.
+        "rollout_ms_shipped": rollout_ms(WagConfig(pred_len=5, action_edges="all"), device, args.repeats),
         "rollout_ms_unshared_history": rollout_ms(WagConfig(), device, args.repeats, shared_history=False),
         "cjepa_rollout_ms": rollout_ms(CJepaConfig(), device, max(3, args.repeats // 10)),
         "gflop_rollout_and_train_step": {name: gflop(cfg) for name, cfg in MODELS.items()},
