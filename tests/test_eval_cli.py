@@ -41,6 +41,14 @@ def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
                                            "final_pos_error_px"} <= set(first["records"][0])
     assert first["model"] == "wag" and first["planner_budget"] == "8/2/2"
     assert "success rate" in capsys.readouterr().out
+    # The search's cost per iteration, per plan of the episode (2 iterations in FAST).
+    trace = first["seeds"][0]["cost_over_iterations"]
+    assert set(trace) <= {"0", "1"} and "0" in trace
+    assert len(trace["0"]["best"]) == 2 and all(np.isfinite(trace["0"]["elite_mean"]))
+    assert trace["0"]["best"][-1] <= trace["0"]["elite_mean"][-1]
+    png = tmp_path / "costs.png"
+    assert main(["plot-costs", str(out / "results.json"), "--out", str(png)]) == 0
+    assert cv2.imread(str(png)) is not None and "cost curves" in capsys.readouterr().out
 
     # The video: observed | decoded-prediction panels only with a decoder; the state encoder has none.
     videos = sorted((tmp_path / "vid").glob("*.mp4"))

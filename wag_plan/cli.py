@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.proposal.training",
     "wag_plan.evaluation.cli",
     "wag_plan.evaluation.exploitation",
+    "wag_plan.evaluation.cost_trace",
     "wag_plan.reproduce",
 )
 

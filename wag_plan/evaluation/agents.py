@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
+from wag_plan.evaluation.cost_trace import CostTrace
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
 
@@ -104,6 +105,7 @@ class LatentPlanningAgent:
         self.protocol, self.runtime, self.name = protocol, runtime, name
         self.observes_state = bool(model.observes_state)
         self.seed = 0
+        self.cost_trace = CostTrace()
 
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
@@ -176,7 +178,9 @@ class LatentPlanningAgent:
                 chosen = init
             else:
                 planner = self.planner_factory(plan_seed(self.seed, plan_index))
-                chosen = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
-                                          problem_ids=[int(i) for i in request.problem_ids]).actions
+                plan = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
+                                        problem_ids=[int(i) for i in request.problem_ids])
+                self.cost_trace.record(plan_index, plan.history)
+                chosen = plan.actions
             actions = self.model.denormalize_actions(chosen)  # (n, H, f, 2)
         return actions.reshape(request.n, proto.horizon * proto.frameskip, 2)

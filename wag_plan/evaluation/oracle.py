@@ -20,6 +20,7 @@ from torch import Tensor
 
 from wag_plan.evaluation.agents import PlannerFactory, plan_seed
 from wag_plan.evaluation.config import OracleCostConfig, ProtocolConfig
+from wag_plan.evaluation.cost_trace import CostTrace
 from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
 from wag_plan.evaluation.simulate import rollout_costs
 
@@ -71,6 +72,7 @@ class OracleAgent:
         self.std = np.tile(np.asarray(action_std, dtype=np.float64).reshape(2), f)
         self.pool = SimulatorPool(workers)
         self.seed = 0
+        self.cost_trace = CostTrace()
 
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
@@ -96,6 +98,7 @@ class OracleAgent:
         init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)
         with torch.inference_mode():
             plan = planner.optimize(cost_fn, init, problem_ids=[int(i) for i in request.problem_ids])
+        self.cost_trace.record(plan_index, plan.history)
         return self._to_rel(plan.actions.cpu().numpy())
 
     def close(self) -> None:

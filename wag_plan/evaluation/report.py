@@ -115,7 +115,8 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
         "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
         "outcomes": {name: sum(r.get("outcome") == name for r in records) for name in FAILURE_CLASSES},
         "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
-                                     "plan_seconds", "episode_plans", "wall_time_s")} for s in seeds],
+                                     "plan_seconds", "episode_plans", "wall_time_s", "cost_over_iterations")
+                   if k in s} for s in seeds],
         "records": records,
     }
 

@@ -198,6 +198,9 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, t
 
                 outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step)
             result = seed_summary(seed, outcome)
+            trace = getattr(agent, "cost_trace", None)
+            if trace is not None:
+                result["cost_over_iterations"] = trace.pop()
             store.save_seed(seed, result)
             results.append(result)
             if not videos_done:
