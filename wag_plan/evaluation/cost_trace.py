@@ -76,7 +76,7 @@ def plot_costs(results: list[Path], out: Path, size: tuple[int, int] = (720, 420
         colour = _COLOURS[k % len(_COLOURS)]
         pts = np.array([point(i, float(y)) for i, y in enumerate(curve)], np.int32)
         cv2.polylines(image, [pts], False, colour, 2)
-        cv2.putText(image, label, (left + 10, top + 18 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        cv2.putText(image, label, (width - right - 230, top + 18 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
     cv2.putText(image, f"best cost / iteration-0 best (y up to {y_max:.2f}); x: iteration 0..{n_max - 1}",
                 (left, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     ok, png = cv2.imencode(".png", image)
