@@ -114,6 +114,11 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
         budget += ["--samples", str(cfg.eval_samples), "--elites", str(max(1, cfg.eval_samples // 10))]
     if cfg.eval_iterations is not None:
         budget += ["--iterations", str(cfg.eval_iterations)]
+
+    def evaluate_stage(name: str, planner: list[str], results: Path, planner_budget: list[str]) -> Stage:
+        return Stage(name, ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
+                            *planner, "--episodes", str(cfg.eval_episodes), "--out", str(results),
+                            "--device", cfg.device, "--no-progress", *planner_budget], None)
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
                           "--seed", str(cfg.seed), "--episodes", str(cfg.episodes),
@@ -144,16 +149,9 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               "--resume", p["proposal_run"] / "last.pt"),
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None),
-        Stage("evaluate", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
-                           "--episodes", str(cfg.eval_episodes), "--out", str(p["eval"]), "--device", cfg.device,
-                           "--no-progress", *budget], None),
-        Stage("evaluate-cem-policy", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model",
-                                      cfg.predictor, "--planner", "cem-policy", "--episodes", str(cfg.eval_episodes),
-                                      "--out", str(p["eval_cem_policy"]), "--device", cfg.device, "--no-progress",
-                                      *budget], None),
-        Stage("evaluate-policy", ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model",
-                                  cfg.predictor, "--planner", "policy", "--episodes", str(cfg.eval_episodes),
-                                  "--out", str(p["eval_policy"]), "--device", cfg.device, "--no-progress"], None),
+        evaluate_stage("evaluate", [], p["eval"], budget),
+        evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
+        evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
     ]
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, PROPOSAL_CEM_PLANNER,
-                                        LatentCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig)
+from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig, PlannerConfig,
+                                        ProtocolConfig, RuntimeConfig, budget_from_flags)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
@@ -66,14 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
-    if args.samples is None and args.elites is None and args.iterations is None and args.init_std is None:
-        return None
-    base = ORACLE_PLANNER if args.model == "oracle" else (
-        PROPOSAL_CEM_PLANNER if args.planner == "cem-policy" else _DEFAULT_BUDGET)
-    return PlannerConfig(num_samples=args.samples or base.num_samples,
-                         num_elites=args.elites or min(base.num_elites, args.samples or base.num_elites),
-                         iterations=args.iterations or base.iterations,
-                         init_std=base.init_std if args.init_std is None else args.init_std)
+    return budget_from_flags(args.model, args.planner, args.samples, args.elites, args.iterations, args.init_std)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -93,6 +93,27 @@ ORACLE_PLANNER = PlannerConfig(num_samples=100, num_elites=10, iterations=10)
 PROPOSAL_CEM_PLANNER = PlannerConfig(init_std=0.5)
 
 
+def default_budget(model: str, planner: str) -> PlannerConfig:
+    """The budget a run gets when no flag changes it: the oracle's smaller one, CEM-from-the-policy's
+    narrower start, else the published 300 / 30 / 30."""
+    if model == "oracle":
+        return ORACLE_PLANNER
+    return PROPOSAL_CEM_PLANNER if planner == "cem-policy" else PlannerConfig()
+
+
+def budget_from_flags(model: str, planner: str, samples: int | None, elites: int | None,
+                      iterations: int | None, init_std: float | None) -> PlannerConfig | None:
+    """``--samples/--elites/--iterations/--init-std`` over :func:`default_budget`; None when none is
+    given (the run then uses the default). Elites default to at most the samples."""
+    if samples is None and elites is None and iterations is None and init_std is None:
+        return None
+    base = default_budget(model, planner)
+    return PlannerConfig(num_samples=samples or base.num_samples,
+                         num_elites=elites or min(base.num_elites, samples or base.num_elites),
+                         iterations=iterations or base.iterations,
+                         init_std=base.init_std if init_std is None else init_std)
+
+
 @dataclass(frozen=True)
 class LatentCostConfig:
     """Cost of a predicted latent state against the goal's, at the LAST predicted step.
@@ -138,5 +159,6 @@ def config_dict(*configs: Any) -> dict[str, Any]:
     return {type(c).__name__: dataclasses.asdict(c) for c in configs}
 
 
-__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "LatentCostConfig", "OracleCostConfig",
+__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS",
+           "default_budget", "budget_from_flags", "LatentCostConfig", "OracleCostConfig",
            "RuntimeConfig", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]

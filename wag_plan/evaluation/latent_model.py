@@ -188,7 +188,7 @@ def load_proposal_for(checkpoint_dir: str | os.PathLike, model: EncoderPredictor
     ours, theirs = loaded.stats, model.stats
     if not (np.allclose(ours.slot_mean, theirs.slot_mean, atol=1e-6) and
             np.isclose(ours.slot_std, theirs.slot_std) and
-            np.allclose(ours.proprio_mean + ours.proprio_std, theirs.proprio_mean + theirs.proprio_std)):
+            np.allclose(ours.proprio_mean, theirs.proprio_mean) and np.allclose(ours.proprio_std, theirs.proprio_std)):
         raise ValueError(f"mismatched checkpoint: {PROPOSAL_FILE} normalises latents differently from the "
                          "predictor (trained on another dataset or slot cache)")
     return PolicyProposal(loaded.policy, horizon, model.action_dim)

@@ -12,9 +12,9 @@ import numpy as np
 import torch
 
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
-from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES,
-                                        PROPOSAL_CEM_PLANNER, PROPOSAL_PLANNERS, LatentCostConfig,
-                                        OracleCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig)
+from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES, PROPOSAL_PLANNERS,
+                                        LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
+                                        RuntimeConfig, default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
 from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
@@ -98,10 +98,7 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
     if opts.planner in PROPOSAL_PLANNERS and opts.model == "oracle":
         raise ValueError(f"--planner {opts.planner} plans with a latent world model's proposal policy; "
                          "the oracle has none (use --planner cem)")
-    default_budget = {"oracle": ORACLE_PLANNER}.get(opts.model, PlannerConfig())
-    if opts.planner == "cem-policy":
-        default_budget = PROPOSAL_CEM_PLANNER
-    budget = opts.planner_config or default_budget
+    budget = opts.planner_config or default_budget(opts.model, opts.planner)
     if opts.planner == "policy":
         header.update(planner_budget="none (the proposal policy's actions, no search)")
     else:

@@ -20,9 +20,10 @@ from torch import nn
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic, write_json_atomic
 from wag_plan.model.normalization import NormStats
+from wag_plan.model.rollout import WindowBatch
 from wag_plan.proposal.policy import PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint
 from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
-from wag_plan.training.distributed import epoch_batches, validation_batches
+from wag_plan.training.distributed import epoch_batches, resolve_device, validation_batches
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,8 @@ class ProposalTrainConfig:
             raise ValueError(f"invalid proposal training config: {self}")
 
 
-def _loss(policy: ProposalPolicy, windows: SplitWindows, ids: Any, device: torch.device) -> torch.Tensor:
-    batch = windows.batch(ids).to(device)
+def _loss(policy: ProposalPolicy, batch: WindowBatch) -> torch.Tensor:
+    """MSE of the blocks proposed from each window's first frame to its last (the goal)."""
     predicted = policy(batch.slots[:, 0], batch.proprio[:, 0], batch.slots[:, -1], batch.proprio[:, -1])
     return nn.functional.mse_loss(predicted, batch.actions)
 
@@ -51,8 +52,9 @@ def _validate(policy: ProposalPolicy, windows: SplitWindows, batch_size: int,
     policy.eval()
     total, zero, count = 0.0, 0.0, 0
     for ids in validation_batches(len(windows), batch_size, 1):
-        total += float(_loss(policy, windows, ids, device)) * len(ids)
-        zero += float((windows.batch(ids).actions ** 2).mean()) * len(ids)
+        batch = windows.batch(ids).to(device)
+        total += float(_loss(policy, batch)) * len(ids)
+        zero += float((batch.actions ** 2).mean()) * len(ids)
         count += len(ids)
     return total / max(count, 1), zero / max(count, 1)
 
@@ -64,8 +66,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     from tqdm import tqdm
 
     started = time.monotonic()
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    dev = resolve_device(device)
     encoder_hash = resolve_slots_hash(data_dir, slots_hash)
     slots = open_slot_cache(data_dir, encoder_hash, model_cfg.n_slots, model_cfg.slot_dim)
     # The same deterministic statistics as the predictor's, so both read the planner's latents alike.
@@ -105,7 +106,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         total = 0.0
         for ids in tqdm(batches, desc=f"proposal epoch {epoch}/{cfg.epochs}", leave=False, disable=not progress,
                         mininterval=1.0):
-            loss = _loss(policy, train_w, ids, dev)
+            loss = _loss(policy, train_w.batch(ids).to(dev))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
