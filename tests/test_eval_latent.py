@@ -105,3 +105,16 @@ def test_the_adapter_hands_the_predictor_normalised_slots_and_decodes_raw_ones()
     expected = (raw - torch.tensor(stats.slot_mean, dtype=torch.float32).reshape(4, 128)) / 0.25
     torch.testing.assert_close(latent.slots, expected)
     torch.testing.assert_close(stats.denormalize_slots(latent.slots), raw, atol=1e-5, rtol=1e-5)
+
+
+def test_latent_cost_of_a_rollout_reads_the_last_or_the_best_step():
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    # Three predicted steps; the middle one is at the goal.
+    slots = torch.stack([torch.full((2, 4, 8), v) for v in (2.0, 0.0, 1.0)], dim=1)  # (2, 3, 4, 8)
+    pred = LatentState(slots, torch.zeros(2, 3, 4))
+    goal = LatentState(torch.zeros(1, 4, 8), torch.zeros(1, 4))
+    torch.testing.assert_close(LatentCost().of_rollout(pred, goal), torch.full((2,), 1.0))
+    torch.testing.assert_close(LatentCost(LatentCostConfig(cost_over="min")).of_rollout(pred, goal), torch.zeros(2))
+    with pytest.raises(ValueError, match="cost_over"):
+        LatentCostConfig(cost_over="mean")

@@ -171,3 +171,44 @@ def test_failure_classes_from_observed_states():
     # A block pushed away and back still "moved": the whole trajectory counts, not only its end.
     pushed_back = run(start, middle=start + [0, 0, 40.0, 0, 0, 0, 0])
     assert failure_class(pushed_back, goal, False) == "both off"
+
+
+def test_closed_loop_replans_every_block(bundle):
+    closed = ProtocolConfig(execute_blocks=1)
+    assert closed.steps_executed == 5 and closed.n_plans == 10 and closed.steps_per_plan == 25
+    eps = build_episodes(bundle, 1, 3, PROTOCOL.goal_offset)
+    spy = SpyAgent()
+    out = run_seed(eps, spy, closed, bundle.render_size)
+    assert len(out.plan_seconds) == 10
+    assert [int(r.steps_left[0]) for r in spy.requests] == list(range(50, 0, -5))
+    assert all(len(p) == 5 for tr in out.traces for p in tr.plans)
+    for bad in (0, 6):
+        with pytest.raises(ValueError, match="execute_blocks"):
+            ProtocolConfig(execute_blocks=bad)
+
+
+def test_the_best_step_cost_is_the_minimum_over_the_simulated_steps(bundle, easy_episodes):
+    from wag_plan.evaluation.simulate import rollout_costs, rollout_states
+
+    rng = np.random.default_rng(1)
+    snaps = np.stack([e.start_sim for e in easy_episodes])
+    goals = np.stack([e.goal_state for e in easy_episodes])
+    actions = rng.normal(0, 0.2, size=(3, 4, 6, 2))
+    last = rollout_costs(snaps, goals, actions, 20.0, 0.35)
+    best = rollout_costs(snaps, goals, actions, 20.0, 0.35, over="min")
+    states = rollout_states(snaps, actions)  # (3, 4, 6, 5)
+    from wag_plan.evaluation.costs import state_cost
+
+    per_step = state_cost(states, goals[:, None, None], OracleCostConfig(20.0, 0.35))
+    np.testing.assert_allclose(last, per_step[..., -1])
+    np.testing.assert_allclose(best, per_step.min(axis=-1))
+    assert (best <= last).all() and (best < last).any()
+
+
+def test_the_oracle_starts_from_an_agent_that_sees_observations_only(bundle, easy_episodes):
+    m, s = bundle.meta["action_rel_mean"], bundle.meta["action_rel_std"]
+    budget = PlannerConfig(num_samples=8, num_elites=2, iterations=1)
+    spy = SpyAgent()
+    oracle = OracleAgent(lambda seed: make_planner("cem", budget, seed), PROTOCOL, m, s, start_from=spy)
+    run_seed(easy_episodes, oracle, PROTOCOL, bundle.render_size)
+    assert spy.requests and all(type(r) is PlanRequest for r in spy.requests)

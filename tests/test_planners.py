@@ -551,3 +551,67 @@ def test_planners_run_on_cuda_and_stay_deterministic(cls):
         quadratic(target[1:2]), torch.zeros(1, H, A, device="cuda"), problem_ids=[1]
     )
     assert torch.equal(alone.actions[0], first.actions[1])
+
+
+# ------------------------------------------------------------------ planners that need more than CEM
+def rosenbrock_chain(actions: torch.Tensor) -> torch.Tensor:
+    """A narrow curved valley over the whole sequence: each action must follow the previous one
+    (x_{i+1} = x_i^2) all the way to the floor at all ones. (P, N, H, A) -> (P, N)."""
+    x = actions.flatten(-2)
+    return ((1 - x[..., :-1]) ** 2 + 100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2).sum(-1)
+
+
+def _cem_for_valley() -> CEM:
+    return CEM(num_samples=64, num_elites=8, iterations=10, seed=0)
+
+
+def test_gradient_refinement_follows_a_narrow_valley_that_cem_cannot():
+    init = torch.zeros(2, 3, 2)
+    vanilla = _cem_for_valley().optimize(rosenbrock_chain, init)
+    refined = planners.GradientRefinement(base=_cem_for_valley(), steps=300, lr=0.02).optimize(rosenbrock_chain, init)
+    assert bool((vanilla.costs > 1.0).all())  # CEM stalls on the valley's walls
+    assert bool((refined.costs < 0.1 * vanilla.costs).all())
+    assert torch.allclose(refined.costs, rosenbrock_chain(refined.actions.unsqueeze(1))[:, 0])
+    assert refined.history.best.shape == (vanilla.history.best.shape[0] + 1, 2)
+    assert torch.equal(refined.history.best[:-1], vanilla.history.best)
+
+
+def test_gradient_refinement_never_returns_worse_than_its_base_and_is_deterministic():
+    init = torch.zeros(2, 3, 2)
+    # A learning rate far too large: the steps diverge, so the base plan must be kept.
+    wild = planners.GradientRefinement(base=_cem_for_valley(), steps=5, lr=50.0)
+    base = _cem_for_valley().optimize(rosenbrock_chain, init)
+    plan = wild.optimize(rosenbrock_chain, init)
+    assert bool((plan.costs <= base.costs).all())
+    again = planners.GradientRefinement(base=_cem_for_valley(), steps=5, lr=50.0).optimize(rosenbrock_chain, init)
+    assert torch.equal(plan.actions, again.actions)
+    with torch.inference_mode():  # evaluators plan in inference mode
+        inside = planners.GradientRefinement(base=_cem_for_valley(), steps=5, lr=50.0).optimize(rosenbrock_chain, init)
+    assert torch.equal(plan.actions, inside.actions)
+
+
+def test_gradient_refinement_refuses_a_cost_without_gradient_and_bad_settings():
+    def black_box(actions: torch.Tensor) -> torch.Tensor:
+        return rosenbrock_chain(actions).detach()
+
+    with pytest.raises(ValueError, match="not differentiable"):
+        planners.GradientRefinement(base=_cem_for_valley(), steps=2).optimize(black_box, torch.zeros(1, 3, 2))
+    for bad in (dict(steps=0), dict(lr=0.0), dict(num_refined=0), dict(base="cem")):
+        with pytest.raises(ValueError):
+            planners.GradientRefinement(**bad)
+
+
+def test_cem_started_from_a_proposal_finds_a_narrow_well_that_vanilla_cem_misses():
+    """The cost is flat except in a narrow well far from the zero init: only a proposal that
+    already knows the consistent action sequence (a learned policy's job) leads CEM into it."""
+    center = torch.full((2, 5, 2), 2.0)
+    center[:, ::2] = -2.0
+
+    def well(actions: torch.Tensor) -> torch.Tensor:
+        return 1.0 - torch.exp(-((actions - center[:, None]) ** 2).sum(dim=(-2, -1)) / (2 * 0.5 ** 2))
+
+    vanilla = CEM(seed=0).optimize(well, torch.zeros(2, 5, 2))
+    proposal = center + 0.3 * torch.randn(center.shape, generator=torch.Generator().manual_seed(0))
+    seeded = CEM(seed=0, init_std=0.5).optimize(well, proposal)
+    assert bool((vanilla.costs > 0.99).all())
+    assert bool((seeded.costs < 0.05).all())

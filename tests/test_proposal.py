@@ -115,7 +115,34 @@ def test_proposal_planners_refuse_a_missing_or_foreign_policy(checkpoint: Path, 
     assert main(["evaluate", "--checkpoint", str(bare), "--planner", "policy", *FAST]) == 2
     assert "mismatched checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "policy", "--model", "oracle", *FAST]) == 2
-    assert "oracle has none" in capsys.readouterr().err
+    assert "--planner policy executes the proposal policy without a model" in capsys.readouterr().err
+
+
+def test_gradient_planners_run_deterministically_and_refuse_the_oracle(checkpoint: Path, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture) -> None:
+    budget = ["--samples", "8", "--elites", "2", "--iterations", "2", "--refine-steps", "3"]
+    for planner in ("cem-grad", "cem-policy-grad"):
+        for run in "ab":
+            assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", planner, *budget, "--out",
+                         str(tmp_path / f"{planner}-{run}"), *FAST]) == 0
+        a, b = (json.loads((tmp_path / f"{planner}-{r}" / "results.json").read_text()) for r in "ab")
+        assert a["records"] == b["records"]
+        assert a["planner_config"]["refine_steps"] == 3
+        # The refinement's row follows CEM's iterations in the cost trace.
+        trace = a["seeds"][0]["cost_over_iterations"]["0"]
+        assert len(trace["best"]) == 3
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "cem-grad", "--model", "oracle",
+                 *FAST]) == 2
+    assert "not differentiable" in capsys.readouterr().err
+
+
+def test_the_oracle_can_start_from_the_proposal_policy(checkpoint: Path, tmp_path: Path) -> None:
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--model", "oracle", "--planner", "cem-policy",
+                 "--samples", "6", "--elites", "2", "--iterations", "1", "--workers", "1", "--out",
+                 str(tmp_path / "o"), *FAST]) == 0
+    result = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert result["model"] == "oracle" and result["planner_config"]["init_std"] == 0.5
+    assert "proposal policy" in result["start"]
 
 
 def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:

@@ -82,7 +82,8 @@ class LatentPlanningAgent:
 
     Per plan: encode the observed history and the goal once, then score all
     episodes' candidates (50 episodes x 300 samples = 15,000 per CEM iteration)
-    in one cost call per iteration, with the cost of the LAST predicted step.
+    in one cost call per iteration, with the cost of the LAST predicted step (or the
+    best one: ``LatentCostConfig.cost_over``).
 
     proposal: where the search starts (default: the zero action, the protocol's
     init); with ``planner_factory`` None the proposal is executed as it is.
@@ -145,7 +146,7 @@ class LatentPlanningAgent:
                 hist = LatentState(history.slots[i:i + 1], history.proprio[i:i + 1])
                 pred = self.model.rollout(hist, hist_actions[i:i + 1], flat[i * n:(i + 1) * n])
                 target = LatentState(goal.slots[i:i + 1], goal.proprio[i:i + 1])  # broadcasts over n
-                out.append(self.cost(pred.take_time(-1), target))
+                out.append(self.cost.of_rollout(pred, target))
             return torch.cat(out)
 
         def chunked(flat: Tensor, p: int, n: int, size: int) -> Tensor:
@@ -155,7 +156,7 @@ class LatentPlanningAgent:
                 problem = torch.arange(r0, r1, device=flat.device) // n
                 hist = LatentState(history.slots[problem], history.proprio[problem])
                 pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1])
-                out.append(self.cost(pred.take_time(-1), LatentState(goal.slots[problem], goal.proprio[problem])))
+                out.append(self.cost.of_rollout(pred, LatentState(goal.slots[problem], goal.proprio[problem])))
             return torch.cat(out)
 
         def cost(actions: Tensor) -> Tensor:
@@ -178,6 +179,10 @@ class LatentPlanningAgent:
                 chosen = init
             else:
                 planner = self.planner_factory(plan_seed(self.seed, plan_index))
+                with torch.inference_mode(False):
+                    # Ordinary copies: a gradient planner differentiates through the rollout, and
+                    # autograd may not save tensors made in inference mode.
+                    history, hist_actions, goal = history.clone(), hist_actions.clone(), goal.clone()
                 plan = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
                                         problem_ids=[int(i) for i in request.problem_ids])
                 self.cost_trace.record(plan_index, plan.history)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wag_plan.evaluation.config import (MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig, PlannerConfig,
+from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig, PlannerConfig,
                                         ProtocolConfig, RuntimeConfig, budget_from_flags)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
@@ -28,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
                    help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
                         "checkpoint's proposal policy, std 0.5) | policy (the proposal policy's actions, no "
-                        "search); or the model-free lower bounds random (random actions) and noop (zero "
+                        "search) | cem-grad, cem-policy-grad (the same, then gradient refinement through the "
+                        "world model); or the model-free lower bounds random (random actions) and noop (zero "
                         "relative actions)")
     p.add_argument("--model", choices=MODEL_NAMES, default="wag",
                    help="wag | cjepa (latent world models) | oracle (the true simulator, privileged)")
@@ -41,8 +42,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--init-std", type=float, default=None,
                    help=f"the planner's initial std over z-scored actions (default {_DEFAULT_BUDGET.init_std}, "
                         "the published protocol's)")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help=f"the -grad planners' Adam steps through the model (default {_DEFAULT_BUDGET.refine_steps})")
+    p.add_argument("--refine-lr", type=float, default=None,
+                   help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
+    p.add_argument("--execute-blocks", type=int, default=None,
+                   help=f"blocks of each plan executed before replanning (default: all {_DEFAULT_PROTOCOL.horizon}, "
+                        "the published protocol; 1 = replan every block, closed loop)")
     p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight)
     p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight)
+    p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
+                   help="score a candidate at its last predicted step (the published protocol) or at its best "
+                        "one (min; success counts at any step); for the oracle too")
     p.add_argument("--out", type=Path, default=None,
                    help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
     p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
@@ -66,7 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
-    return budget_from_flags(args.model, args.planner, args.samples, args.elites, args.iterations, args.init_std)
+    return budget_from_flags(args.model, args.planner, args.samples, args.elites, args.iterations, args.init_std,
+                             args.refine_steps, args.refine_lr)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -76,8 +88,9 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,
         model=args.model, planner=args.planner, out=args.out, video=args.video,
         video_episodes=args.video_episodes,
-        protocol=ProtocolConfig(episodes_per_seed=args.episodes), planner_config=_budget(args),
-        cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight),
+        protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks), planner_config=_budget(args),
+        cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
+                              cost_over=args.cost_over),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress)
     evaluate(opts)

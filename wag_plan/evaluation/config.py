@@ -13,13 +13,17 @@ from typing import Any
 
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
-PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-policy", "policy", "random", "noop")
+PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-grad", "cem-policy", "cem-policy-grad",
+                                  "policy", "random", "noop")
 MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle")
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
 # Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):
 # "policy" executes its proposal as it is; "cem-policy" starts CEM from it.
-PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "policy")
+PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "cem-policy-grad", "policy")
+# Planners that refine CEM's result by gradient descent through the world model (differentiable
+# models only: not the oracle).
+GRADIENT_PLANNERS: tuple[str, ...] = ("cem-grad", "cem-policy-grad")
 
 
 @dataclass(frozen=True)
@@ -30,9 +34,11 @@ class ProtocolConfig:
     goal_offset: env steps from start to goal inside one recorded trajectory.
     budget_steps: env steps an episode may take; success at ANY step counts.
     frameskip: env actions per model step (one 10-d action token).
-    horizon: model steps per plan; horizon * frameskip env steps are executed
-        before replanning (the whole plan, as the protocol prescribes).
+    horizon: model steps per plan.
     history_len: observed frames (at frameskip spacing) given to the model.
+    execute_blocks: model steps of each plan executed before replanning; None =
+        the whole plan (``horizon``), as the published protocol prescribes. Fewer
+        closes the loop more often (more plans per episode).
     """
 
     episodes_per_seed: int = 50
@@ -41,20 +47,31 @@ class ProtocolConfig:
     frameskip: int = 5
     horizon: int = 5
     history_len: int = 3
+    execute_blocks: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("episodes_per_seed", "goal_offset", "budget_steps", "frameskip", "horizon", "history_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.execute_blocks is not None and not 1 <= self.execute_blocks <= self.horizon:
+            raise ValueError(f"execute_blocks must be in 1..horizon ({self.horizon}) or None, "
+                             f"got {self.execute_blocks}")
 
     @property
     def steps_per_plan(self) -> int:
+        """Env steps of one plan (what an agent returns)."""
         return self.horizon * self.frameskip
 
     @property
+    def steps_executed(self) -> int:
+        """Env steps of each plan executed before the next plan."""
+        blocks = self.horizon if self.execute_blocks is None else self.execute_blocks
+        return blocks * self.frameskip
+
+    @property
     def n_plans(self) -> int:
-        """Plans per episode (the last one may execute fewer than ``steps_per_plan`` steps)."""
-        return -(-self.budget_steps // self.steps_per_plan)
+        """Plans per episode (the last one may execute fewer than ``steps_executed`` steps)."""
+        return -(-self.budget_steps // self.steps_executed)
 
     @property
     def action_dim(self) -> int:
@@ -64,20 +81,29 @@ class ProtocolConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Sampling budget of the optimiser (CEM's names; MPPI/iCEM/shooting reuse them)."""
+    """Sampling budget of the optimiser (CEM's names; MPPI/iCEM/shooting reuse them).
+
+    refine_steps / refine_lr / refine_count: the gradient planners' Adam steps, learning rate
+    (z-scored action units) and how many sequences (CEM's result + its best elites) they refine.
+    """
 
     num_samples: int = 300
     num_elites: int = 30
     iterations: int = 30
     init_std: float = 1.0
+    refine_steps: int = 20
+    refine_lr: float = 0.05
+    refine_count: int = 4
 
     def __post_init__(self) -> None:
-        if min(self.num_samples, self.num_elites, self.iterations) < 1:
+        if min(self.num_samples, self.num_elites, self.iterations, self.refine_steps, self.refine_count) < 1:
             raise ValueError(f"planner budget must be positive, got {self}")
         if self.num_elites > self.num_samples:
             raise ValueError(f"num_elites {self.num_elites} > num_samples {self.num_samples}")
         if not self.init_std > 0:
             raise ValueError(f"init_std must be > 0, got {self.init_std}")
+        if not self.refine_lr > 0:
+            raise ValueError(f"refine_lr must be > 0, got {self.refine_lr}")
 
     def label(self) -> str:
         return f"{self.num_samples}/{self.num_elites}/{self.iterations}"
@@ -94,47 +120,71 @@ PROPOSAL_CEM_PLANNER = PlannerConfig(init_std=0.5)
 
 
 def default_budget(model: str, planner: str) -> PlannerConfig:
-    """The budget a run gets when no flag changes it: the oracle's smaller one, CEM-from-the-policy's
-    narrower start, else the published 300 / 30 / 30."""
-    if model == "oracle":
-        return ORACLE_PLANNER
-    return PROPOSAL_CEM_PLANNER if planner == "cem-policy" else PlannerConfig()
+    """The budget a run gets when no flag changes it: the published 300 / 30 / 30 or the oracle's
+    smaller one, with CEM-from-the-policy's narrower start."""
+    base = ORACLE_PLANNER if model == "oracle" else PlannerConfig()
+    if planner in ("cem-policy", "cem-policy-grad"):
+        return dataclasses.replace(base, init_std=PROPOSAL_CEM_PLANNER.init_std)
+    return base
 
 
 def budget_from_flags(model: str, planner: str, samples: int | None, elites: int | None,
-                      iterations: int | None, init_std: float | None) -> PlannerConfig | None:
-    """``--samples/--elites/--iterations/--init-std`` over :func:`default_budget`; None when none is
-    given (the run then uses the default). Elites default to at most the samples."""
-    if samples is None and elites is None and iterations is None and init_std is None:
+                      iterations: int | None, init_std: float | None, refine_steps: int | None = None,
+                      refine_lr: float | None = None) -> PlannerConfig | None:
+    """``--samples/--elites/--iterations/--init-std/--refine-steps/--refine-lr`` over
+    :func:`default_budget`; None when none is given (the run then uses the default). Elites
+    default to at most the samples."""
+    given = {"num_samples": samples, "iterations": iterations, "init_std": init_std,
+             "refine_steps": refine_steps, "refine_lr": refine_lr}
+    if elites is None and all(v is None for v in given.values()):
         return None
     base = default_budget(model, planner)
-    return PlannerConfig(num_samples=samples or base.num_samples,
-                         num_elites=elites or min(base.num_elites, samples or base.num_elites),
-                         iterations=iterations or base.iterations,
-                         init_std=base.init_std if init_std is None else init_std)
+    changes = {k: v for k, v in given.items() if v is not None}
+    changes["num_elites"] = elites or min(base.num_elites, changes.get("num_samples", base.num_samples))
+    return dataclasses.replace(base, **changes)
+
+
+# Which predicted steps a candidate's cost is read from: "last" = the last predicted step (the
+# published protocol); "min" = the best step of the plan (success counts at ANY step, and a
+# replanning agent scored at a fixed horizon keeps postponing its arrival).
+COST_OVER: tuple[str, ...] = ("last", "min")
+
+
+def _check_cost_over(value: str) -> None:
+    if value not in COST_OVER:
+        raise ValueError(f"cost_over must be one of {', '.join(COST_OVER)}, got {value!r}")
 
 
 @dataclass(frozen=True)
 class LatentCostConfig:
-    """Cost of a predicted latent state against the goal's, at the LAST predicted step.
+    """Cost of a predicted latent state against the goal's.
 
-    cost = slot_weight * MSE(slots) + proprio_weight * MSE(z-scored proprio).
+    cost = slot_weight * MSE(slots) + proprio_weight * MSE(z-scored proprio), at the
+    last predicted step (``cost_over="last"``, the protocol) or the best predicted
+    block end (``"min"``).
     """
 
     slot_weight: float = 1.0
     proprio_weight: float = 1.0
+    cost_over: str = "last"
 
     def __post_init__(self) -> None:
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
             raise ValueError(f"cost weights must be >= 0 and not both 0, got {self}")
+        _check_cost_over(self.cost_over)
 
 
 @dataclass(frozen=True)
 class OracleCostConfig:
-    """State-distance cost of the oracle: the success metric's errors in units of its thresholds."""
+    """State-distance cost of the oracle: the success metric's errors in units of its thresholds,
+    after the last simulated step (``cost_over="last"``) or at the best env step (``"min"``)."""
 
     pos_scale_px: float = SUCCESS_POS_PX
     angle_scale_rad: float = SUCCESS_ANGLE_RAD
+    cost_over: str = "last"
+
+    def __post_init__(self) -> None:
+        _check_cost_over(self.cost_over)
 
 
 @dataclass(frozen=True)
@@ -159,6 +209,6 @@ def config_dict(*configs: Any) -> dict[str, Any]:
     return {type(c).__name__: dataclasses.asdict(c) for c in configs}
 
 
-__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS",
-           "default_budget", "budget_from_flags", "LatentCostConfig", "OracleCostConfig",
+__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "GRADIENT_PLANNERS",
+           "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "OracleCostConfig",
            "RuntimeConfig", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]

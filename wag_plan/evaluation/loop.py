@@ -6,7 +6,8 @@ positions, pi/9 on the block angle) decides success; success at ANY step of
 the budget counts, step 0 included (the start already at the goal, reported as
 ``trivial``). An episode stops at its first success. All unfinished episodes
 are planned together in one ``agent.plan`` call, and the whole plan
-(``horizon * frameskip`` env steps) is executed before replanning.
+(``horizon * frameskip`` env steps) is executed before replanning, unless
+``ProtocolConfig.execute_blocks`` asks for a closed loop (fewer blocks per plan).
 
 History padding at an episode's start: the model wants ``history_len`` frames
 ``frameskip`` apart, but only the start frame exists. Missing frames repeat
@@ -221,7 +222,7 @@ def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolCo
             actions = np.asarray(agent.plan(request, plan_index), dtype=np.float64)
         plan_seconds.append(time.perf_counter() - tp)
         plans_per_call.append(len(active))
-        n_exec = min(protocol.steps_per_plan, left)
+        n_exec = min(protocol.steps_executed, left)
         if actions.shape[0] != len(active) or actions.shape[1] < n_exec or actions.shape[2:] != (2,):
             raise ValueError(f"agent {agent.name} returned actions of shape {actions.shape}, "
                              f"expected ({len(active)}, >={n_exec}, 2)")

@@ -35,7 +35,7 @@ class SimulatorPool:
     def costs(self, snapshots: np.ndarray, goals: np.ndarray, actions_rel: np.ndarray,
               cost: OracleCostConfig) -> np.ndarray:
         """(P, 10), (P, 7), (P, N, T, 2) -> (P, N)."""
-        args = (cost.pos_scale_px, cost.angle_scale_rad)
+        args = (cost.pos_scale_px, cost.angle_scale_rad, cost.cost_over)
         p = len(snapshots)
         if self.workers == 1 or p < 2:
             return rollout_costs(snapshots, goals, actions_rel, *args)
@@ -57,15 +57,22 @@ class SimulatorPool:
 
 class OracleAgent:
     """CEM over the true simulator; candidates live in the same z-scored action space as a
-    world model's (data mean/std per relative action component)."""
+    world model's (data mean/std per relative action component).
+
+    start_from: an agent whose plan (relative actions (n, steps, 2), from observations only,
+    e.g. the proposal policy) is where the search starts; None = the zero action.
+    """
 
     name = "oracle"
     privileged = True
     observes_state = False
 
     def __init__(self, planner_factory: PlannerFactory, protocol: ProtocolConfig, action_mean: np.ndarray,
-                 action_std: np.ndarray, cost: OracleCostConfig = OracleCostConfig(), workers: int = 1) -> None:
-        self.planner_factory, self.protocol, self.cost = planner_factory, protocol, cost
+                 action_std: np.ndarray, cost: OracleCostConfig = OracleCostConfig(), workers: int = 1,
+                 start_from: Any | None = None) -> None:
+        self.planner_factory, self.protocol, self.cost, self.start_from = planner_factory, protocol, cost, start_from
+        # The loop puts observed states into requests only for agents that read them (state encoders).
+        self.observes_state = bool(getattr(start_from, "observes_state", False))
         f = protocol.frameskip
         # One action token = f relative actions, step-major: tile the 2-d statistics.
         self.mean = np.tile(np.asarray(action_mean, dtype=np.float64).reshape(2), f)
@@ -76,11 +83,18 @@ class OracleAgent:
 
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
+        if self.start_from is not None:
+            self.start_from.reset(seed)
 
     def _to_rel(self, tokens: np.ndarray) -> np.ndarray:
         """(..., H, 2 f) z-scored tokens -> (..., H * f, 2) relative actions."""
         rel = tokens * self.std + self.mean
         return rel.reshape(*tokens.shape[:-2], -1, 2)
+
+    def _to_tokens(self, rel: np.ndarray) -> np.ndarray:
+        """(n, H * f, 2) relative actions -> (n, H, 2 f) z-scored tokens."""
+        p = self.protocol
+        return (np.asarray(rel, dtype=np.float64).reshape(len(rel), p.horizon, p.action_dim) - self.mean) / self.std
 
     def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:  # type: ignore[override]
         if not isinstance(request, PrivilegedPlanRequest):
@@ -95,7 +109,10 @@ class OracleAgent:
 
         p = self.protocol
         planner = self.planner_factory(plan_seed(self.seed, plan_index))
-        init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)
+        if self.start_from is None:
+            init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)
+        else:
+            init = torch.as_tensor(self._to_tokens(self.start_from.plan(request.observations_only(), plan_index)))
         with torch.inference_mode():
             plan = planner.optimize(cost_fn, init, problem_ids=[int(i) for i in request.problem_ids])
         self.cost_trace.record(plan_index, plan.history)

@@ -8,7 +8,7 @@ from wag_plan.evaluation.config import PlannerConfig
 
 # --planner name -> class name in the planners package.
 _PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting",
-                    "cem-policy": "CEM"}
+                    "cem-policy": "CEM", "cem-grad": "CEM", "cem-policy-grad": "CEM"}
 
 
 def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
@@ -17,6 +17,7 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     CEM and iCEM take the whole budget; MPPI has no elites (it weights every
     sample) and random shooting has neither elites nor iterations beyond one
     round of ``num_samples * iterations`` samples, so the same compute is spent.
+    The ``-grad`` planners are CEM followed by :class:`planners.GradientRefinement`.
     """
     if name not in _PLANNER_CLASSES:
         raise ValueError(f"unknown planner {name!r}; choose one of {sorted(_PLANNER_CLASSES)} "
@@ -29,6 +30,10 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     if cls is None:
         raise ValueError(f"planners has no {_PLANNER_CLASSES[name]} (yet)")
     c = config
+    if name in ("cem-grad", "cem-policy-grad"):
+        base = make_planner("cem", config, seed)
+        return planners.GradientRefinement(base=base, steps=c.refine_steps, lr=c.refine_lr,
+                                           num_refined=min(c.refine_count, c.num_elites + 1))
     if name in ("cem", "icem", "cem-policy"):
         return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
                    init_std=c.init_std, seed=seed)

@@ -97,6 +97,10 @@ class PrivilegedPlanRequest(PlanRequest):
         _check_array("sim_state", self.sim_state, 2)
         _check_array("true_goal_state", self.true_goal_state, 2)
 
+    def observations_only(self) -> PlanRequest:
+        """The same request without the simulator, for a non-privileged helper of the oracle."""
+        return PlanRequest(**{f.name: getattr(self, f.name) for f in fields(PlanRequest)})
+
 
 @runtime_checkable
 class Agent(Protocol):
@@ -131,6 +135,9 @@ class LatentState:
     def take_time(self, t: int) -> "LatentState":
         """One time step of a (B, T, ...) state -> (B, ...)."""
         return LatentState(self.slots[:, t], self.proprio[:, t])
+
+    def clone(self) -> "LatentState":
+        return LatentState(self.slots.clone(), self.proprio.clone())
 
     def repeat_each(self, k: int) -> "LatentState":
         """(B, ...) -> (B * k, ...): each row repeated k times consecutively."""

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
-from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES, PROPOSAL_PLANNERS,
-                                        LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
+from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
+                                        PROPOSAL_PLANNERS, LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
                                         RuntimeConfig, default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
@@ -95,9 +95,12 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         header.update(model="none", planner_budget="none", observation="none",
                       random_actions={"mean": mean.tolist(), "std": std.tolist()})
         return RandomAgent(protocol, mean, std), header, digests
-    if opts.planner in PROPOSAL_PLANNERS and opts.model == "oracle":
-        raise ValueError(f"--planner {opts.planner} plans with a latent world model's proposal policy; "
-                         "the oracle has none (use --planner cem)")
+    if opts.planner in GRADIENT_PLANNERS and opts.model == "oracle":
+        raise ValueError(f"--planner {opts.planner} differentiates through the world model; the oracle's "
+                         "simulator is not differentiable (use --planner cem or cem-policy)")
+    if opts.planner == "policy" and opts.model == "oracle":
+        raise ValueError("--planner policy executes the proposal policy without a model; run it with --model wag "
+                         "(--model oracle takes --planner cem-policy: CEM in the simulator from the policy)")
     budget = opts.planner_config or default_budget(opts.model, opts.planner)
     if opts.planner == "policy":
         header.update(planner_budget="none (the proposal policy's actions, no search)")
@@ -111,32 +114,54 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         make_planner(opts.planner, budget, 0)  # fail now, not after the first seed, on a bad name
     if opts.model == "oracle":
         mean, std = _action_stats(bundle)
+        oracle_cost = OracleCostConfig(cost_over=opts.cost.cost_over)
         header.update(model="oracle", observation="simulator (privileged baseline)",
-                      oracle_cost=dataclasses.asdict(OracleCostConfig()),
+                      oracle_cost=dataclasses.asdict(oracle_cost),
                       oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
-                                   "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the last step"
+                                   "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the "
+                                   + ("last step" if oracle_cost.cost_over == "last" else "best step")
                                    + ("; reduced sample budget (the simulator is slow)" if budget != PlannerConfig()
                                       else "")))
-        agent = OracleAgent(factory, protocol, mean, std, workers=opts.runtime.workers)
+        start_from = None
+        if opts.planner in PROPOSAL_PLANNERS:
+            # The search starts from the policy of the checkpoint, which reads observations only.
+            start_from, _, digests = _latent_agent(opts, bundle, "wag", with_planner=False)
+            header.update(start="the proposal policy of the checkpoint (from observations)")
+        agent = OracleAgent(factory, protocol, mean, std, oracle_cost, workers=opts.runtime.workers,
+                            start_from=start_from)
         return agent, header, digests
+    agent, latent_header, digests = _latent_agent(opts, bundle, opts.model, with_planner=opts.planner != "policy",
+                                                  factory=factory)
+    header.update(latent_header)
+    return agent, header, digests
+
+
+def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str, with_planner: bool,
+                  factory: Any = None) -> tuple[LatentPlanningAgent, dict[str, Any], dict[str, str]]:
+    """The latent world-model agent of the checkpoint (its proposal loaded for the proposal planners),
+    its header entries and the digests of its files."""
+    protocol = opts.protocol
+    header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
-    model = load_latent_model(opts.checkpoint, opts.model, device, opts.runtime.encode_chunk)
+    with torch.inference_mode(False):  # ordinary parameters: the gradient planners differentiate through them
+        model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk)
     encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
     if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
         raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
                          f"bundle renders {bundle.render_size} px")
     root = Path(opts.checkpoint)
     digests = {ENCODER_FILE: file_digest(root / ENCODER_FILE),
-               PREDICTOR_FILES[opts.model]: file_digest(root / PREDICTOR_FILES[opts.model])}
-    header.update(model=opts.model, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
+               PREDICTOR_FILES[model_name]: file_digest(root / PREDICTOR_FILES[model_name])}
+    header.update(model=model_name, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
                   cost=dataclasses.asdict(opts.cost), device=str(device),
                   encoder_kind=getattr(model.encoder, "kind", None))
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
-        proposal = load_proposal_for(root, model, protocol.horizon, device)
+        with torch.inference_mode(False):
+            proposal = load_proposal_for(root, model, protocol.horizon, device)
         digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
-    agent = LatentPlanningAgent(model, None if opts.planner == "policy" else factory, LatentCost(opts.cost),
-                                protocol, opts.runtime, name=opts.model, proposal=proposal)
+    agent = LatentPlanningAgent(model, factory if with_planner else None, LatentCost(opts.cost),
+                                protocol, opts.runtime, name=model_name, proposal=proposal)
     return agent, header, digests
 
 

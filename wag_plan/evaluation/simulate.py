@@ -9,34 +9,38 @@ from envs.physics import PushTWorld
 from envs.pusht_env import RELATIVE_ACTION_SCALE
 
 
-def rollout_final_states(snapshots: np.ndarray, actions_rel: np.ndarray) -> np.ndarray:
-    """Final observation states of every candidate.
+def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray) -> np.ndarray:
+    """Observation states of every candidate after each step.
 
     snapshots: (P, 10) start snapshots; actions_rel: (P, N, T, 2) relative actions.
-    Returns (P, N, 5): agent x, y, block x, y, angle (unwrapped) after T steps.
+    Returns (P, N, T, 5): agent x, y, block x, y, angle (unwrapped) after steps 1..T.
 
     Each candidate runs in a freshly built world: reusing one would carry
     pymunk's cached contact impulses from one candidate into the next, making
     costs depend on evaluation order (and so on how work is split over workers).
     """
     p, n, steps, _ = actions_rel.shape
-    out = np.empty((p, n, 5))
+    out = np.empty((p, n, steps, 5))
     for i in range(p):
         for j in range(n):
             world = PushTWorld()
             world.set_sim_state(snapshots[i])
             agent = world.agent
-            for a in actions_rel[i, j]:
+            for k, a in enumerate(actions_rel[i, j]):
                 px, py = agent.position
                 world.step_to_target(px + RELATIVE_ACTION_SCALE * float(a[0]), py + RELATIVE_ACTION_SCALE * float(a[1]))
-            s = world.get_sim_state()
-            out[i, j] = s[:5]
+                out[i, j, k] = world.get_sim_state()[:5]
     return out
 
 
 def rollout_costs(snapshots: np.ndarray, goals: np.ndarray, actions_rel: np.ndarray,
-                  pos_scale: float, angle_scale: float) -> np.ndarray:
-    """(P, 10), (P, >=5), (P, N, T, 2) -> (P, N) ``pos_error / pos_scale + angle_error / angle_scale``."""
-    final = rollout_final_states(snapshots, actions_rel)
-    pos, ang = goal_errors(final, np.asarray(goals)[:, None, :5])
-    return pos / pos_scale + ang / angle_scale
+                  pos_scale: float, angle_scale: float, over: str = "last") -> np.ndarray:
+    """(P, 10), (P, >=5), (P, N, T, 2) -> (P, N) ``pos_error / pos_scale + angle_error / angle_scale``
+    after the last step (``over="last"``) or at the best step (``"min"``)."""
+    states = rollout_states(snapshots, actions_rel)
+    if over == "last":
+        states = states[:, :, -1:]
+    elif over != "min":
+        raise ValueError(f"over must be 'last' or 'min', got {over!r}")
+    pos, ang = goal_errors(states, np.asarray(goals)[:, None, None, :5])
+    return (pos / pos_scale + ang / angle_scale).min(axis=-1)
