@@ -118,3 +118,19 @@ def test_latent_cost_of_a_rollout_reads_the_last_or_the_best_step():
     torch.testing.assert_close(LatentCost(LatentCostConfig(cost_over="min")).of_rollout(pred, goal), torch.zeros(2))
     with pytest.raises(ValueError, match="cost_over"):
         LatentCostConfig(cost_over="mean")
+
+
+def test_the_proposal_trust_region_adds_the_weighted_distance_from_the_proposal():
+    from wag_plan.evaluation.agents import _near_proposal
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    proposal = torch.randn(2, 5, 10, generator=torch.Generator().manual_seed(0))
+
+    def base(actions):
+        return actions.sum(dim=(-2, -1))
+
+    cost = _near_proposal(base, proposal, weight=3.0)
+    candidates = torch.stack([proposal, proposal + 1.0], dim=1)  # (2, 2, 5, 10)
+    torch.testing.assert_close(cost(candidates), base(candidates) + torch.tensor([[0.0, 3.0], [0.0, 3.0]]))
+    with pytest.raises(ValueError, match="proposal_weight"):
+        LatentCostConfig(proposal_weight=-1.0)

@@ -43,3 +43,17 @@ def test_two_processes_match_one(tmp_path: Path) -> None:
     assert len(single) == len(ddp) == 2
     for a, b in zip(single, ddp):
         assert b == pytest.approx(a, rel=1e-4, abs=1e-6)
+
+
+def test_devices_resolve_in_one_place_with_clear_errors():
+    import torch
+
+    from wag_plan.device import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="unknown device"):
+        resolve_device("gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            resolve_device("cuda")

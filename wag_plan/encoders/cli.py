@@ -61,7 +61,7 @@ def _encode(args: argparse.Namespace) -> int:
     _threads(args)
     from wag_plan.encoders.loading import load_encoder
     from wag_plan.encoders.slot_cache import encode_dataset
-    from wag_plan.encoders.training import resolve_device
+    from wag_plan.device import resolve_device
     enc = load_encoder(args.checkpoint, device=resolve_device(args.device))
     t = time.monotonic()
     root = encode_dataset(args.data, enc, batch_size=args.batch_size)

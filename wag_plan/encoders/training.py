@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
+from wag_plan.device import resolve_device
 from wag_plan.encoders.frames import FrameSplit
 from wag_plan.encoders.losses import LossConfig, supervised_loss, unsupervised_loss
 from wag_plan.encoders.metrics import decomposition_metrics, validation_score
@@ -40,14 +41,6 @@ class TrainConfig:
     val_frames: int = 512
     seed: int = 0
     loss: LossConfig = field(default_factory=LossConfig)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda requested but CUDA is not available")
-    return torch.device(name)
 
 
 def _lr_at(step: int, cfg: TrainConfig) -> float:

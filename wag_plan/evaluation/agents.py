@@ -32,6 +32,17 @@ def plan_seed(seed: int, plan_index: int) -> int:
     return int(seed) * 1_000 + int(plan_index)
 
 
+def _near_proposal(cost_fn: Callable[[Tensor], Tensor], proposal: Tensor, weight: float) -> Callable[[Tensor], Tensor]:
+    """``cost_fn`` plus ``weight`` x the mean squared distance of each candidate (P, N, H, A) from its
+    problem's proposal (P, H, A)."""
+
+    def cost(actions: Tensor) -> Tensor:
+        distance = (actions - proposal.to(actions)[:, None]).square().mean(dim=(-2, -1))
+        return cost_fn(actions) + weight * distance
+
+    return cost
+
+
 class NoopAgent:
     """Zero relative actions: the PD target is the agent's own position (a lower bound)."""
 
@@ -183,7 +194,10 @@ class LatentPlanningAgent:
                     # Ordinary copies: a gradient planner differentiates through the rollout, and
                     # autograd may not save tensors made in inference mode.
                     history, hist_actions, goal = history.clone(), hist_actions.clone(), goal.clone()
-                plan = planner.optimize(self.cost_fn(history, hist_actions, goal), init,
+                cost_fn = self.cost_fn(history, hist_actions, goal)
+                if self.proposal is not None and self.cost.config.proposal_weight > 0:
+                    cost_fn = _near_proposal(cost_fn, init, self.cost.config.proposal_weight)
+                plan = planner.optimize(cost_fn, init,
                                         problem_ids=[int(i) for i in request.problem_ids])
                 self.cost_trace.record(plan_index, plan.history)
                 chosen = plan.actions

@@ -51,6 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the published protocol; 1 = replan every block, closed loop)")
     p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight)
     p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight)
+    p.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight,
+                   help="with cem-policy(-grad): add this weight x the mean squared distance (z-scored) of a "
+                        "candidate from the proposal policy's actions to its cost (a trust region; 0 = none)")
     p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
                    help="score a candidate at its last predicted step (the published protocol) or at its best "
                         "one (min; success counts at any step); for the oracle too")
@@ -90,7 +93,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         video_episodes=args.video_episodes,
         protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks), planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
-                              cost_over=args.cost_over),
+                              cost_over=args.cost_over, proposal_weight=args.proposal_weight),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress)
     evaluate(opts)

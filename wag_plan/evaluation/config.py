@@ -161,17 +161,22 @@ class LatentCostConfig:
 
     cost = slot_weight * MSE(slots) + proprio_weight * MSE(z-scored proprio), at the
     last predicted step (``cost_over="last"``, the protocol) or the best predicted
-    block end (``"min"``).
+    block end (``"min"``). With a proposal policy, ``proposal_weight`` adds that weight
+    times the mean squared distance of the candidate's z-scored actions from the
+    policy's: a trust region that keeps the search where the model was trained.
     """
 
     slot_weight: float = 1.0
     proprio_weight: float = 1.0
     cost_over: str = "last"
+    proposal_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
             raise ValueError(f"cost weights must be >= 0 and not both 0, got {self}")
         _check_cost_over(self.cost_over)
+        if self.proposal_weight < 0:
+            raise ValueError(f"proposal_weight must be >= 0, got {self.proposal_weight}")
 
 
 @dataclass(frozen=True)

@@ -34,16 +34,6 @@ PROPOSAL_FILE = "proposal.pt"
 STATE_ENCODER_KIND = "state_encoder"
 
 
-def resolve_device(name: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu; anything else as given."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(name)
-    except RuntimeError as err:
-        raise ValueError(f"unknown device {name!r}: {err}") from err
-
-
 class EncoderPredictorModel:
     """:class:`~wag_plan.evaluation.protocol.LatentWorldModel` over an encoder and a predictor.
 

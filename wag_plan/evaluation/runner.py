@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wag_plan.device import resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
                                         PROPOSAL_PLANNERS, LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
@@ -18,7 +19,7 @@ from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, 
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
 from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
-                                              load_latent_model, load_proposal_for, resolve_device)
+                                              load_latent_model, load_proposal_for)
 from wag_plan.evaluation.loop import run_seed
 from wag_plan.evaluation.oracle import OracleAgent
 from wag_plan.evaluation.planning import make_planner

@@ -23,7 +23,8 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
 from wag_plan.proposal.policy import PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint
 from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
-from wag_plan.training.distributed import epoch_batches, resolve_device, validation_batches
+from wag_plan.device import resolve_device
+from wag_plan.training.distributed import epoch_batches, validation_batches
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from wag_plan.device import resolve_device
 from wag_plan.model.masking import BatchShard
 
 
@@ -47,19 +48,6 @@ class Distributed:
         """This process's place in a global batch of ``global_batch`` samples."""
         offset = shard_bounds(global_batch, self.rank, self.world_size)[0]
         return BatchShard(generator, offset, global_batch, self.all_reduce_sum if self.active else None)
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """"cpu", "cuda" or "auto" (cuda when available) -> a device; DDP ranks get their own GPU."""
-    if name not in ("cpu", "cuda", "auto"):
-        raise ValueError(f"--device must be cpu, cuda or auto, got {name!r}")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda: no CUDA device is available")
-        return torch.device("cuda", local_rank % torch.cuda.device_count())
-    return torch.device("cpu")
 
 
 def init_distributed(device_name: str) -> Distributed:
