@@ -49,3 +49,22 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
     assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "cut.pt", True)),
                  "--data", str(root), "--windows", "20"]) == 0
     assert "ignore the actions: goal_zone, block, agent, proprio" in capsys.readouterr().out
+
+
+def test_pose_readout_recovers_linearly_encoded_poses_and_its_errors_are_in_pixels():
+    from wag_plan.model.pose_readout import PoseReadout, pose_errors
+
+    rng = np.random.default_rng(0)
+    n = 2000
+    states = np.stack([rng.uniform(50, 450, n), rng.uniform(50, 450, n), rng.uniform(50, 450, n),
+                       rng.uniform(50, 450, n), rng.uniform(0, 2 * np.pi, n)], axis=1)
+    targets = np.stack([states[:, 2] / 100, states[:, 3] / 100, np.cos(states[:, 4]), np.sin(states[:, 4])], 1)
+    mix = rng.normal(size=(4, 2 * 8))
+    slots = (targets @ mix).reshape(n, 2, 8)  # block pose linearly in the slots
+    proprio = np.c_[states[:, :2] / 100, np.zeros((n, 2))]  # agent position in the proprio
+    readout = PoseReadout.fit(slots[:1500], proprio[:1500], states[:1500], ridge=1e-6)
+    exact = pose_errors(readout.predict(slots[1500:], proprio[1500:]), states[1500:])
+    assert exact["block_px"] < 1e-3 and exact["agent_px"] < 1e-3 and exact["angle_rad"] < 1e-5
+    assert exact["within_success"] == 1.0
+    shuffled = pose_errors(readout.predict(slots[1500:][::-1], proprio[1500:]), states[1500:])
+    assert shuffled["block_px"] > 100 and shuffled["within_success"] < 0.05

@@ -12,6 +12,13 @@ permutation). Per token it reports
 
 A planner can only steer what responds to the actions, so a slot whose
 action_effect is 0 gives the latent cost nothing to optimise.
+
+Poses, in pixels: a ridge readout (``PoseReadout``) fitted on the train split
+maps one frame's tokens to agent and block poses; on the held-out windows'
+last future frame it reports the median agent / block error (px), the block
+angle error (rad) and the fraction the success criterion would accept, read
+from the TRUE slots (the encoder's precision, a floor for planning), the
+predicted ones and the copied last history frame.
 """
 
 from __future__ import annotations
@@ -28,9 +35,11 @@ from wag_plan.encoders.protocol import SLOT_NAMES
 
 @torch.inference_mode()
 def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, seed: int = 0,
-                    split: str = "val") -> dict[str, Any]:
+                    split: str = "val", readout_frames: int = 40_000, readout_ridge: float = 1.0) -> dict[str, Any]:
     """The table above as a dict: ``{token: {pred_mse, copy_mse, action_effect}}`` plus counts."""
+    from wag_plan.data.windows import frame_rows
     from wag_plan.model import load_predictor
+    from wag_plan.model.pose_readout import PoseReadout, pose_errors
     from wag_plan.training.data import SplitWindows, open_slot_cache
 
     loaded = load_predictor(predictor_path)
@@ -40,7 +49,8 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                                  loaded.stats)
     rng = np.random.default_rng(seed)
     n = min(windows, len(split_windows))
-    batch = split_windows.batch(np.sort(rng.choice(len(split_windows), n, replace=False)))
+    window_ids = np.sort(rng.choice(len(split_windows), n, replace=False))
+    batch = split_windows.batch(window_ids)
     th = cfg.history_len
     history = (batch.slots[:, :th], batch.proprio[:, :th], batch.actions[:, :th - 1])
     future_actions = batch.actions[:, th - 1:]
@@ -62,18 +72,40 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                         "action_effect": mse(recorded.slots[:, :, k], shuffled.slots[:, :, k])}
     tokens["proprio"] = {"pred_mse": mse(recorded.proprio, true_proprio), "copy_mse": mse(copy_proprio, true_proprio),
                          "action_effect": mse(recorded.proprio, shuffled.proprio)}
+
+    # Poses in pixels, through a readout fitted on the train split.
+    train_rows = np.sort(rng.choice(len(slots["train"]), min(readout_frames, len(slots["train"])), replace=False))
+    train_state = np.load(Path(data_dir) / "train" / "state.npy", mmap_mode="r")[train_rows]
+    readout = PoseReadout.fit(
+        loaded.stats.normalize_slots(np.asarray(slots["train"][train_rows], dtype=np.float32)),
+        loaded.stats.normalize_proprio(np.load(Path(data_dir) / "train" / "proprio.npy", mmap_mode="r")[train_rows]
+                                       .astype(np.float32)), train_state, ridge=readout_ridge)
+    last_rows = frame_rows(split_windows.starts[window_ids], cfg.history_len + cfg.pred_len, cfg.frameskip)[:, -1]
+    truth = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")[last_rows]
+    poses = {name: pose_errors(readout.predict(s_.numpy(), p_.numpy()), truth) for name, (s_, p_) in {
+        "encoder": (true_slots[:, -1], true_proprio[:, -1]),
+        "predicted": (recorded.slots[:, -1], recorded.proprio[:, -1]),
+        "copy": (copy_slots[:, -1], copy_proprio[:, -1])}.items()}
     return {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
-            "config": cfg.to_dict(), "tokens": tokens}
+            "config": cfg.to_dict(), "tokens": tokens, "readout_frames": len(train_rows),
+            "poses_at_last_step": poses}
 
 
 def _run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
-    result = probe_predictor(args.predictor, args.data, args.windows, args.seed, args.split)
+    result = probe_predictor(args.predictor, args.data, args.windows, args.seed, args.split, args.readout_frames,
+                             args.readout_ridge)
     print(f"{'token':12s} {'pred_mse':>10s} {'copy_mse':>10s} {'action_effect':>14s}")
     for name, row in result["tokens"].items():
         print(f"{name:12s} {row['pred_mse']:10.5f} {row['copy_mse']:10.5f} {row['action_effect']:14.5f}")
     if args.json:
         write_json_atomic(args.json, result)
+    steps = result["config"]["pred_len"]
+    print(f"poses read out {steps} steps ahead ({result['readout_frames']} train frames fitted; median errors):")
+    print(f"{'from':10s} {'agent px':>9s} {'block px':>9s} {'angle rad':>10s} {'within success':>15s}")
+    for name, row in result["poses_at_last_step"].items():
+        print(f"{name:10s} {row['agent_px']:9.1f} {row['block_px']:9.1f} {row['angle_rad']:10.3f} "
+              f"{row['within_success']:15.1%}")
     ignored = [n for n, r in result["tokens"].items() if r["action_effect"] < 1e-8 and n != "background"]
     print(f"probe: {result['windows']} {args.split} windows; tokens that ignore the actions: "
           f"{', '.join(ignored) if ignored else 'none'}")
@@ -88,6 +120,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--windows", type=int, default=512)
     p.add_argument("--split", default="val")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--readout-frames", type=int, default=40_000, help="train frames the pose readout is fitted on")
+    p.add_argument("--readout-ridge", type=float, default=1.0, help="the readout's ridge penalty")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, help="also write the result here")
     p.set_defaults(func=_run)
