@@ -30,12 +30,15 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     provenance = json.loads((ckpt / "provenance.json").read_text())
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
     assert set(provenance["stages"]) >= {"collect", "train-encoder", "encode", "train", "train-proposal",
-                                           "evaluate", "evaluate-cem-policy", "evaluate-policy"}
+                                           "evaluate", "evaluate-cem-policy", "evaluate-policy",
+                                           "evaluate-cem-policy-trust", "evaluate-oracle-cem-policy"}
     assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
     assert provenance["dataset"]["stats"]["episodes"] == 5
     assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
     assert provenance["evaluate_policy"]["planner"] == "policy"
     assert provenance["evaluate_cem_policy"]["planner"] == "cem-policy"
+    assert provenance["evaluate_cem_policy_trust"]["cost"]["proposal_weight"] == 3.0
+    assert provenance["evaluate_oracle_cem_policy"]["model"] == "oracle"
     assert provenance["predictor"]["training_log"]["predictor_config"]["pred_len"] == 5
     assert provenance["versions"]["torch"] == torch.__version__
     # The shipped files load with weights_only=True.
@@ -44,4 +47,4 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     # A second run finds every stage done and re-runs none of them.
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count("done earlier, skipped") == 11
+    assert second.stdout.count("done earlier, skipped") == 13

@@ -3,9 +3,11 @@
 Stages run in order, each one an ordinary ``wag-plan`` command (so every
 figure can be rerun by hand): collect, data-stats, train-encoder,
 encoder-report, encode, train, train-proposal, export-episodes, then the
-checkpoint folder is assembled and evaluated three ways (the published CEM
+checkpoint folder is assembled and evaluated five ways (the published CEM
 protocol, the headline; CEM started from the proposal policy; the proposal
-policy alone), and its ``provenance.json`` written.
+policy alone; CEM from the policy in a trust region; and the oracle, the true
+simulator, with CEM from the policy: the planner's ceiling), and its
+``provenance.json`` written.
 
 Two predictor settings differ from the paper's PushT table, both measured
 (README, World model): T_p = 5 (the planning horizon; with the paper's 3 the
@@ -54,6 +56,7 @@ class ReproduceConfig:
     pred_len: int = 5
     action_edges: str = "all"
     proposal_epochs: int = 10
+    trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     eval_episodes: int = 50
     # None keeps the protocol's CEM budget (300 / 30 / 30); smaller values are for quick tests.
@@ -97,6 +100,8 @@ def _paths(out: Path) -> dict[str, Path]:
         "proposal_run": out / "proposal",
         "eval_cem_policy": out / "eval-cem-policy",
         "eval_policy": out / "eval-policy",
+        "eval_cem_policy_trust": out / "eval-cem-policy-trust",
+        "eval_oracle_cem_policy": out / "eval-oracle-cem-policy",
         "checkpoint": out / "checkpoint",
         "eval": out / "eval",
         "data_stats": out / "data_stats.json",
@@ -115,8 +120,9 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
     if cfg.eval_iterations is not None:
         budget += ["--iterations", str(cfg.eval_iterations)]
 
-    def evaluate_stage(name: str, planner: list[str], results: Path, planner_budget: list[str]) -> Stage:
-        return Stage(name, ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", cfg.predictor,
+    def evaluate_stage(name: str, planner: list[str], results: Path, planner_budget: list[str],
+                       model: str = cfg.predictor) -> Stage:
+        return Stage(name, ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", model,
                             *planner, "--episodes", str(cfg.eval_episodes), "--out", str(results),
                             "--device", cfg.device, "--no-progress", *planner_budget], None)
     return [
@@ -152,6 +158,12 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
         evaluate_stage("evaluate", [], p["eval"], budget),
         evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
         evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
+        evaluate_stage("evaluate-cem-policy-trust",
+                       ["--planner", "cem-policy", "--proposal-weight", str(cfg.trust_region_weight)],
+                       p["eval_cem_policy_trust"], budget),
+        # The planner's ceiling: the same policy-seeded CEM with the true simulator as the model.
+        evaluate_stage("evaluate-oracle-cem-policy", ["--planner", "cem-policy", "--workers", str(cfg.workers)],
+                       p["eval_oracle_cem_policy"], budget, model="oracle"),
     ]
 
 
@@ -229,6 +241,8 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "evaluate": _summary(results),
         "evaluate_cem_policy": _summary(_read_json(p["eval_cem_policy"] / "results.json") or {}),
         "evaluate_policy": _summary(_read_json(p["eval_policy"] / "results.json") or {}),
+        "evaluate_cem_policy_trust": _summary(_read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
+        "evaluate_oracle_cem_policy": _summary(_read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
     }
     path = p["checkpoint"] / "provenance.json"
     write_json_atomic(path, provenance)
@@ -276,6 +290,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--action-edges", choices=("graph", "all"), default=defaults.action_edges,
                    help="WaG's action edges (paper: graph)")
     p.add_argument("--proposal-epochs", type=int, default=defaults.proposal_epochs)
+    p.add_argument("--trust-region-weight", type=float, default=defaults.trust_region_weight,
+                   help="--proposal-weight of the evaluate-cem-policy-trust stage")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
     p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
     p.add_argument("--eval-samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
@@ -292,7 +308,7 @@ def _main(args: argparse.Namespace) -> int:
                           predictor_epochs=args.predictor_epochs,
                           predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                           pred_len=args.pred_len, action_edges=args.action_edges,
-                          proposal_epochs=args.proposal_epochs,
+                          proposal_epochs=args.proposal_epochs, trust_region_weight=args.trust_region_weight,
                           eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                           eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
                           device=args.device)
