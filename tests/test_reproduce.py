@@ -33,6 +33,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
                                            "evaluate", "evaluate-cem-policy", "evaluate-policy",
                                            "evaluate-cem-policy-trust", "evaluate-oracle-cem-policy"}
     assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
+    assert all("git_commit" in stage for name, stage in provenance["stages"].items() if name != "assemble")
     assert provenance["dataset"]["stats"]["episodes"] == 5
     assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
     assert provenance["evaluate_policy"]["planner"] == "policy"

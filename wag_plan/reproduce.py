@@ -172,7 +172,8 @@ def _run_stage(stage: Stage, log: StageLog) -> None:
     if log.status(stage.name) == "started" and stage.resume_flag and stage.resume_marker is not None \
             and stage.resume_marker.exists():
         argv.append(stage.resume_flag)
-    log.record(stage.name, status="started", argv=["wag-plan", *argv])
+    # Each stage keeps the commit it ran at: a resumed pipeline may span several.
+    log.record(stage.name, status="started", argv=["wag-plan", *argv], git_commit=_git_commit())
     print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
     start = time.time()
     # A subprocess per stage: each command owns its process (threads, progress bars, memory).
@@ -197,6 +198,15 @@ def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
     return ckpt
 
 
+def _git_commit() -> str:
+    """The checkout's HEAD ("" outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        return ""
+
+
 def _versions() -> dict[str, str]:
     import numpy
     import pymunk
@@ -204,12 +214,7 @@ def _versions() -> dict[str, str]:
 
     import wag_plan
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent).stdout.strip()
-    except OSError:
-        commit = ""
-    return {"wag_plan": wag_plan.__version__, "git_commit": commit, "python": platform.python_version(),
+    return {"wag_plan": wag_plan.__version__, "git_commit": _git_commit(), "python": platform.python_version(),
             "torch": torch.__version__, "numpy": numpy.__version__, "pymunk": pymunk.version,
             "platform": platform.platform()}
 
@@ -232,7 +237,7 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "command": command,
         "config": asdict(cfg),
         "stages": log.entries,
-        "versions": _versions(),
+        "versions": _versions(),  # when this file was written; stages[...]["git_commit"]: when each ran
         "dataset": {"meta": {k: data_meta.get(k) for k in ("seed", "render_size", "splits", "policy", "stats")},
                     "stats": _read_json(p["data_stats"])},
         "encoder": {"kind": cfg.encoder_kind, "metrics": _read_json(p["encoder_report"])},
