@@ -12,7 +12,10 @@ building the model, the optimizer and the data), on GPU
 planning call: 300 candidates x 5 steps from a shared history of 3 frames,
 under ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all
 threads, which a busy shared machine inflates less than the wall time). The
-load average is recorded beside the numbers.
+``_bf16`` figures run the same call with bfloat16 weights and inputs
+(``wag-plan evaluate --precision bfloat16``); ``--rollout-only`` measures just the
+rollouts, float32 and bfloat16 interleaved. The load average is recorded beside
+the numbers.
 """
 
 from __future__ import annotations
@@ -89,20 +92,22 @@ def train_worker(name: str, batches: int, device: torch.device) -> dict[str, Any
 
 
 def rollout_ms(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
-               horizon: int = 5, shared_history: bool = True) -> float:
+               horizon: int = 5, shared_history: bool = True, dtype: torch.dtype = torch.float32) -> float:
     """Median wall-clock latency of one planning rollout call (ms)."""
-    return rollout_timing(config, device, repeats, candidates, horizon, shared_history)[0]
+    return rollout_timing(config, device, repeats, candidates, horizon, shared_history, dtype)[0]
 
 
 def rollout_timing(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
-                   horizon: int = 5, shared_history: bool = True) -> tuple[float, float]:
-    """Median wall-clock and CPU (all threads) time of one planning rollout call, in ms."""
+                   horizon: int = 5, shared_history: bool = True,
+                   dtype: torch.dtype = torch.float32) -> tuple[float, float]:
+    """Median wall-clock and CPU (all threads) time of one planning rollout call, in ms
+    (``dtype``: the predictor's weights and inputs, as ``wag-plan evaluate --precision``)."""
     torch.manual_seed(0)
-    model = build_predictor(config).to(device).eval()
+    model = build_predictor(config).to(device, dtype).eval()
     b = 1 if shared_history else candidates
-    history = (torch.randn(b, 3, 4, 128, device=device), torch.randn(b, 3, 4, device=device),
-               torch.randn(b, 2, 10, device=device))
-    actions = torch.randn(candidates, horizon, 10, device=device)
+    history = (torch.randn(b, 3, 4, 128, device=device, dtype=dtype), torch.randn(b, 3, 4, device=device, dtype=dtype),
+               torch.randn(b, 2, 10, device=device, dtype=dtype))
+    actions = torch.randn(candidates, horizon, 10, device=device, dtype=dtype)
     wall, cpu = [], []
     with torch.inference_mode():
         for i in range(repeats + 3):
@@ -148,12 +153,29 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=30, help="rollout calls to take the median of")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch CPU threads")
+    parser.add_argument("--rollout-only", action="store_true",
+                        help="only the rollout latencies, float32 vs bfloat16 interleaved (no training)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     if args.worker:
         print(json.dumps(train_worker(args.worker, args.batches, device)))
+        return 0
+
+    if args.rollout_only:
+        # Both precisions interleaved in one run, so that machine load affects them alike.
+        shipped = WagConfig(pred_len=5, action_edges="all")
+        pairs = {"rollout_ms": [], "rollout_ms_bf16": [], "rollout_ms_shipped": [], "rollout_ms_shipped_bf16": []}
+        for _ in range(3):
+            for key, cfg, dt in (("rollout_ms", WagConfig(), torch.float32), ("rollout_ms_bf16", WagConfig(), torch.bfloat16),
+                                 ("rollout_ms_shipped", shipped, torch.float32),
+                                 ("rollout_ms_shipped_bf16", shipped, torch.bfloat16)):
+                pairs[key].append(rollout_ms(cfg, device, args.repeats, dtype=dt))
+        result = {"device": args.device, "torch_threads": torch.get_num_threads(),
+                  "load_average_1min": os.getloadavg()[0],
+                  **{key: statistics.median(values) for key, values in pairs.items()}}
+        _emit(result, args.json)
         return 0
 
     trained = {name: _run_worker(name, args.batches, args.device, args.threads) for name in MODELS}
@@ -181,6 +203,9 @@ def main() -> int:
         "rollout_ms_slide": rollout_ms(WagConfig(beyond_horizon="slide"), device, args.repeats),
         # The shipped checkpoint's settings (wag-plan reproduce): T_p 5, action edges to all nodes.
         "rollout_ms_shipped": rollout_ms(WagConfig(pred_len=5, action_edges="all"), device, args.repeats),
+        "rollout_ms_bf16": rollout_ms(WagConfig(), device, args.repeats, dtype=torch.bfloat16),
+        "rollout_ms_shipped_bf16": rollout_ms(WagConfig(pred_len=5, action_edges="all"), device, args.repeats,
+                                              dtype=torch.bfloat16),
         "rollout_ms_unshared_history": rollout_ms(WagConfig(), device, args.repeats, shared_history=False),
         "cjepa_rollout_ms": rollout_ms(CJepaConfig(), device, max(3, args.repeats // 10)),
         "gflop_rollout_and_train_step": {name: gflop(cfg) for name, cfg in MODELS.items()},
@@ -191,12 +216,16 @@ def main() -> int:
         "wag_est_30_epochs_min": wag["step_ms"] / 1000 * full_epoch_batches * 30 / 60,
         "full_epoch_batches": full_epoch_batches,
     }
+    _emit(result, args.json)
+    return 0
+
+
+def _emit(result: dict[str, Any], path: Path | None) -> None:
     text = json.dumps(result, indent=2)
     print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
-    return 0
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -134,3 +134,24 @@ def test_the_proposal_trust_region_adds_the_weighted_distance_from_the_proposal(
     torch.testing.assert_close(cost(candidates), base(candidates) + torch.tensor([[0.0, 3.0], [0.0, 3.0]]))
     with pytest.raises(ValueError, match="proposal_weight"):
         LatentCostConfig(proposal_weight=-1.0)
+
+
+def test_bfloat16_rollouts_stay_close_to_float32_and_return_float32():
+    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.encoders import StateEncoder
+    from wag_plan.model import NormStats, WagConfig, build_predictor
+
+    torch.manual_seed(0)
+    predictor = build_predictor(WagConfig(pred_len=2)).eval()
+    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4)
+    models = {dt: EncoderPredictorModel(StateEncoder(), predictor, stats, torch.device("cpu"), rollout_dtype=dt)
+              for dt in (torch.float32, torch.bfloat16)}
+    history = LatentState(torch.randn(1, 3, 4, 128), torch.randn(1, 3, 4))
+    actions, candidates = torch.randn(1, 2, 10), torch.randn(16, 5, 10)
+    with torch.inference_mode():
+        full, half = (models[dt].rollout(history, actions, candidates) for dt in (torch.float32, torch.bfloat16))
+    assert half.slots.dtype == torch.float32 and half.slots.shape == full.slots.shape
+    assert float((half.slots - full.slots).abs().max()) < 0.1 * float(full.slots.abs().max())
+    assert next(predictor.parameters()).dtype == torch.float32  # the original predictor is untouched
+    with pytest.raises(ValueError, match="rollout_dtype"):
+        EncoderPredictorModel(StateEncoder(), predictor, stats, torch.device("cpu"), rollout_dtype=torch.float16)

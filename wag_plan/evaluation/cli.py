@@ -63,6 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, help="write mp4s of the first episodes of the first seed here")
     p.add_argument("--video-episodes", type=int, default=4)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
+                        "on GPUs; predictions differ slightly, recorded in results.json)")
     p.add_argument("--workers", type=int, default=2, help="processes for the oracle's simulator rollouts")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, where the small per-problem rollouts "
                         "run fastest single-threaded on a shared machine; torch's own on CUDA)")
@@ -95,7 +98,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
-        resume=not args.no_resume, progress=not args.no_progress)
+        resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)
     evaluate(opts)
     return 0
 

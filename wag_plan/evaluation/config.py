@@ -209,6 +209,9 @@ class RuntimeConfig:
     threads: int | None = None
 
 
+ROLLOUT_PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
+
+
 def config_dict(*configs: Any) -> dict[str, Any]:
     """Flat JSON-able view of several configs, keyed by class name."""
     return {type(c).__name__: dataclasses.asdict(c) for c in configs}
@@ -216,4 +219,4 @@ def config_dict(*configs: Any) -> dict[str, Any]:
 
 __all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "GRADIENT_PLANNERS",
            "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "OracleCostConfig",
-           "RuntimeConfig", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]
+           "RuntimeConfig", "ROLLOUT_PRECISIONS", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]

@@ -16,6 +16,7 @@ The predictor must have been trained on the slots of exactly this encoder
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any
@@ -44,9 +45,16 @@ class EncoderPredictorModel:
     """
 
     def __init__(self, encoder: Any, predictor: Any, stats: Any, device: torch.device,
-                 encode_chunk: int = 512) -> None:
+                 encode_chunk: int = 512, rollout_dtype: torch.dtype = torch.float32) -> None:
         cfg = predictor.config
         self.encoder, self.predictor, self.stats = encoder, predictor, stats
+        if rollout_dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"rollout_dtype must be float32 or bfloat16, got {rollout_dtype}")
+        # bfloat16 rollouts run on a bf16 copy of the predictor (AMX / tensor-core matmuls);
+        # predictions come back as float32, so costs are always computed in float32.
+        self.rollout_dtype = rollout_dtype
+        self._rollout_predictor = predictor if rollout_dtype == torch.float32 else \
+            copy.deepcopy(predictor).to(rollout_dtype)
         self.device = device
         self.history_len = int(cfg.history_len)
         self.frameskip = int(cfg.frameskip)
@@ -89,8 +97,10 @@ class EncoderPredictorModel:
 
     # --- dynamics ---------------------------------------------------------------------------
     def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
-        out = self.predictor.rollout(history.slots, history.proprio, history_actions, candidates)
-        return LatentState(out.slots, out.proprio)
+        dt = self.rollout_dtype
+        out = self._rollout_predictor.rollout(history.slots.to(dt), history.proprio.to(dt), history_actions.to(dt),
+                                              candidates.to(dt))
+        return LatentState(out.slots.to(torch.float32), out.proprio.to(torch.float32))
 
     # --- for videos ---------------------------------------------------------------------------
     @property
@@ -121,7 +131,7 @@ def _require(path: Path, what: str) -> Path:
 
 
 def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: torch.device,
-                      encode_chunk: int = 512) -> EncoderPredictorModel:
+                      encode_chunk: int = 512, rollout_dtype: torch.dtype = torch.float32) -> EncoderPredictorModel:
     """Encoder + ``model`` predictor from ``checkpoint_dir``, checked to belong together."""
     from wag_plan.encoders import load_encoder
     from wag_plan.model import load_predictor
@@ -139,7 +149,7 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
     if loaded.encoder_hash != encoder.encoder_hash():
         raise ValueError(f"mismatched checkpoint: {PREDICTOR_FILES[model]} was trained on the slots of encoder "
                          f"{loaded.encoder_hash}, but {ENCODER_FILE} is encoder {encoder.encoder_hash()}")
-    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk)
+    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk, rollout_dtype)
 
 
 class PolicyProposal:

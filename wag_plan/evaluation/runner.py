@@ -14,7 +14,7 @@ import torch
 from wag_plan.device import resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
-                                        PROPOSAL_PLANNERS, LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
+                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
                                         RuntimeConfig, default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
@@ -50,6 +50,9 @@ class EvaluateOptions:
     planner_config: PlannerConfig | None = None
     cost: LatentCostConfig = field(default_factory=LatentCostConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    # The world model's rollouts in float32 (default) or bfloat16 (~1.5x faster on CPUs with AMX;
+    # the predictions differ slightly, so it is part of what a result is, unlike RuntimeConfig).
+    rollout_precision: str = "float32"
     resume: bool = True
     progress: bool = True
 
@@ -62,6 +65,9 @@ class EvaluateOptions:
             raise ValueError("give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds repeat: {self.seeds}")
+        if self.rollout_precision not in ROLLOUT_PRECISIONS:
+            raise ValueError(f"unknown rollout precision {self.rollout_precision!r}; choose one of "
+                             f"{', '.join(ROLLOUT_PRECISIONS)}")
 
     @property
     def model_free(self) -> bool:
@@ -145,7 +151,8 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
     with torch.inference_mode(False):  # ordinary parameters: the gradient planners differentiate through them
-        model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk)
+        model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk,
+                                  getattr(torch, opts.rollout_precision))
     encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
     if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
         raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
@@ -154,8 +161,8 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     digests = {ENCODER_FILE: file_digest(root / ENCODER_FILE),
                PREDICTOR_FILES[model_name]: file_digest(root / PREDICTOR_FILES[model_name])}
     header.update(model=model_name, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
-                  cost=dataclasses.asdict(opts.cost), device=str(device),
-                  encoder_kind=getattr(model.encoder, "kind", None))
+                  cost=dataclasses.asdict(opts.cost), rollout_precision=opts.rollout_precision,
+                  device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
         with torch.inference_mode(False):
