@@ -65,7 +65,18 @@ class GradientRefinement:
         if plan.elites is not None and self.num_refined > 1:
             start = torch.cat([start, plan.elites[:, : self.num_refined - 1]], dim=1)
         bounds = resolve_bounds(getattr(self.base, "bounds", None), init_mean)
-        best_actions, best_costs = plan.actions.clone(), plan.costs.clone()
+        with torch.inference_mode(False):  # ordinary tensors: they are updated under autograd below
+            best_actions, best_costs = plan.actions.clone(), plan.costs.clone()
+            rows = torch.arange(len(best_costs), device=best_costs.device)
+
+        def keep_cheapest(candidates: Tensor, costs: Tensor) -> None:
+            """Replace a problem's best where one of its candidates (P, R, H, A) costs less."""
+            costs = costs.detach().where(torch.isfinite(costs), torch.full_like(costs, float("inf")))
+            cheapest = costs.argmin(dim=1)
+            better = costs[rows, cheapest].to(best_costs.dtype) < best_costs
+            best_actions[better] = candidates.detach()[rows, cheapest][better].to(best_actions.dtype)
+            best_costs[better] = costs[rows, cheapest][better].to(best_costs.dtype)
+
         # inference_mode(False): callers often plan inside inference mode, which forbids autograd.
         with torch.inference_mode(False), torch.enable_grad():
             x = start.detach().clone().requires_grad_(True)
@@ -80,6 +91,7 @@ class GradientRefinement:
                     raise ValueError("cost_fn is not differentiable with respect to the actions (its costs carry "
                                      "no gradient); GradientRefinement needs a differentiable cost: use the base "
                                      "planner alone for a black-box one")
+                keep_cheapest(x, costs)  # the costs of x before this step
                 finite = torch.isfinite(costs)
                 optimiser.zero_grad()
                 costs.where(finite, torch.zeros_like(costs)).sum().backward()
@@ -88,11 +100,7 @@ class GradientRefinement:
                     x.copy_(bounds.clamp_samples(x))
             refined = x.detach()
         final = evaluate_costs(cost_fn, refined)  # (P, R), +inf where non-finite
-        cheapest = final.argmin(dim=1)
-        rows = torch.arange(len(final), device=final.device)
-        improved = final[rows, cheapest] < best_costs
-        best_actions[improved] = refined[rows, cheapest][improved].to(best_actions.dtype)
-        best_costs = torch.where(improved, final[rows, cheapest].to(best_costs.dtype), best_costs)
+        keep_cheapest(refined, final)
         refined_mean = final.where(torch.isfinite(final), best_costs[:, None]).mean(dim=1)
         history = CostHistory(best=torch.cat([plan.history.best, best_costs[None].to(plan.history.best.dtype)]),
                               elite_mean=torch.cat([plan.history.elite_mean,
