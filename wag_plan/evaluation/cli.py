@@ -49,8 +49,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--execute-blocks", type=int, default=None,
                    help=f"blocks of each plan executed before replanning (default: all {_DEFAULT_PROTOCOL.horizon}, "
                         "the published protocol; 1 = replan every block, closed loop)")
-    p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight)
-    p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight)
+    p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight,
+                   help="weight of the slots' MSE to the goal in the latent cost")
+    p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight,
+                   help="weight of the z-scored proprio's MSE to the goal in the latent cost")
     p.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight,
                    help="with cem-policy(-grad): add this weight x the mean squared distance (z-scored) of a "
                         "candidate from the proposal policy's actions to its cost (a trust region; 0 = none)")
