@@ -57,3 +57,20 @@ def test_devices_resolve_in_one_place_with_clear_errors():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device"):
             resolve_device("cuda")
+
+
+def test_thread_counts_are_applied_and_checked():
+    import torch
+
+    from wag_plan.device import apply_threads
+
+    before = torch.get_num_threads()
+    try:
+        apply_threads(None)
+        assert torch.get_num_threads() == before
+        apply_threads(1)
+        assert torch.get_num_threads() == 1
+        with pytest.raises(ValueError, match="--threads"):
+            apply_threads(0)
+    finally:
+        torch.set_num_threads(before)

@@ -1,4 +1,4 @@
-"""``--device auto|cpu|cuda|cuda:N`` -> a ``torch.device``: the one place every command resolves it."""
+"""``--device auto|cpu|cuda|cuda:N`` -> a ``torch.device``, and ``--threads``: where and how a command computes."""
 
 from __future__ import annotations
 
@@ -21,3 +21,12 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
         if device.index is None:
             device = torch.device("cuda", local_rank % torch.cuda.device_count())
     return device
+
+
+def apply_threads(threads: int | None) -> None:
+    """``--threads N``: torch's intra-op CPU threads for this process (None = leave torch's own)."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    torch.set_num_threads(int(threads))

@@ -23,7 +23,7 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
 from wag_plan.proposal.policy import PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint
 from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
-from wag_plan.device import resolve_device
+from wag_plan.device import apply_threads, resolve_device
 from wag_plan.training.distributed import epoch_batches, validation_batches
 
 
@@ -138,6 +138,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
 
 
 def _run(args: argparse.Namespace) -> int:
+    apply_threads(args.threads)
     cfg = ProposalTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     model_cfg = ProposalConfig(width=args.width, hidden_layers=args.hidden_layers)
     result = train_proposal(args.data, args.out, cfg, model_cfg, args.slots_hash, args.device, args.resume,
@@ -164,5 +165,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's own, one per core); give fewer when another job "
+                        "shares the cores: oversubscribed threads ran epochs 4-8x slower here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)

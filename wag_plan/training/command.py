@@ -42,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop after this much wall time: the running epoch ends early, is validated and "
                         "checkpointed; --resume then goes on with the next epoch")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's own, one per core); give fewer when another job "
+                        "shares the cores: oversubscribed threads ran epochs 4-8x slower here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or per-epoch lines")
 
     t = p.add_argument_group("training (TrainConfig)")
@@ -104,6 +107,9 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from wag_plan.device import apply_threads
+
+    apply_threads(args.threads)
     model_cfg = model_config_from_args(args)
     options = TrainOptions(data_dir=args.data, out_dir=args.out or Path("runs") / args.predictor, model=model_cfg,
                            train=train_config_from_args(args), slots_hash=args.slots_hash, device=args.device,
