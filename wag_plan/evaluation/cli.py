@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, LatentCostConfig, PlannerConfig,
-                                        ProtocolConfig, RuntimeConfig, budget_from_flags)
+from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
+                                        LatentCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig,
+                                        budget_from_flags)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
@@ -65,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, help="write mp4s of the first episodes of the first seed here")
     p.add_argument("--video-episodes", type=int, default=4)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+    p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
                    help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
                         "on GPUs; predictions differ slightly, recorded in results.json)")
     p.add_argument("--workers", type=int, default=2, help="processes for the oracle's simulator rollouts")
@@ -96,7 +97,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,
         model=args.model, planner=args.planner, out=args.out, video=args.video,
         video_episodes=args.video_episodes,
-        protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks), planner_config=_budget(args),
+        protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks),
+        planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),

@@ -123,7 +123,7 @@ def default_budget(model: str, planner: str) -> PlannerConfig:
     """The budget a run gets when no flag changes it: the published 300 / 30 / 30 or the oracle's
     smaller one, with CEM-from-the-policy's narrower start."""
     base = ORACLE_PLANNER if model == "oracle" else PlannerConfig()
-    if planner in ("cem-policy", "cem-policy-grad"):
+    if planner in PROPOSAL_PLANNERS:  # ("policy" runs no search: the budget goes unused)
         return dataclasses.replace(base, init_std=PROPOSAL_CEM_PLANNER.init_std)
     return base
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from wag_plan.evaluation.config import PlannerConfig
+from wag_plan.evaluation.config import GRADIENT_PLANNERS, PlannerConfig
 
 # --planner name -> class name in the planners package.
 _PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting",
@@ -30,7 +30,7 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     if cls is None:
         raise ValueError(f"planners has no {_PLANNER_CLASSES[name]} (yet)")
     c = config
-    if name in ("cem-grad", "cem-policy-grad"):
+    if name in GRADIENT_PLANNERS:
         base = make_planner("cem", config, seed)
         return planners.GradientRefinement(base=base, steps=c.refine_steps, lr=c.refine_lr,
                                            num_refined=min(c.refine_count, c.num_elites + 1))

@@ -150,9 +150,8 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     protocol = opts.protocol
     header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
-    with torch.inference_mode(False):  # ordinary parameters: the gradient planners differentiate through them
-        model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk,
-                                  getattr(torch, opts.rollout_precision))
+    model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk,
+                              getattr(torch, opts.rollout_precision))
     encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
     if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
         raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
@@ -165,8 +164,7 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
-        with torch.inference_mode(False):
-            proposal = load_proposal_for(root, model, protocol.horizon, device)
+        proposal = load_proposal_for(root, model, protocol.horizon, device)
         digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
     agent = LatentPlanningAgent(model, factory if with_planner else None, LatentCost(opts.cost),
                                 protocol, opts.runtime, name=model_name, proposal=proposal)
@@ -190,18 +188,20 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     if threads:
         torch.set_num_threads(int(threads))
     try:
+        # Built outside inference mode: the gradient planners differentiate through the model's
+        # parameters, which autograd cannot do with tensors made in inference mode.
+        agent, header, digests = build_agent(opts, bundle)
         with torch.inference_mode():
-            return _evaluate(opts, bundle, bundle_path, t0, log)
+            return _evaluate(opts, bundle, bundle_path, agent, header, digests, t0, log)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, t0: float,
-              log: Any) -> dict[str, Any]:
+def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, agent: Any, header: dict[str, Any],
+              digests: dict[str, str], t0: float, log: Any) -> dict[str, Any]:
     from tqdm import tqdm
 
     protocol = opts.protocol
-    agent, header, digests = build_agent(opts, bundle)
     header = {"kind": "wag_plan_evaluation", **header, "checkpoint": str(opts.checkpoint),
               "episodes_file": str(bundle_path), "protocol": dataclasses.asdict(protocol),
               "history_padding": HISTORY_PADDING, "goal_replay": GOAL_REPLAY,

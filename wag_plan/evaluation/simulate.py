@@ -9,18 +9,18 @@ from envs.physics import PushTWorld
 from envs.pusht_env import RELATIVE_ACTION_SCALE
 
 
-def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray) -> np.ndarray:
-    """Observation states of every candidate after each step.
+def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: bool = True) -> np.ndarray:
+    """Observation states of every candidate after each step (or, ``every_step=False``, the last).
 
     snapshots: (P, 10) start snapshots; actions_rel: (P, N, T, 2) relative actions.
-    Returns (P, N, T, 5): agent x, y, block x, y, angle (unwrapped) after steps 1..T.
+    Returns (P, N, T or 1, 5): agent x, y, block x, y, angle (unwrapped) after steps 1..T (or T).
 
     Each candidate runs in a freshly built world: reusing one would carry
     pymunk's cached contact impulses from one candidate into the next, making
     costs depend on evaluation order (and so on how work is split over workers).
     """
     p, n, steps, _ = actions_rel.shape
-    out = np.empty((p, n, steps, 5))
+    out = np.empty((p, n, steps if every_step else 1, 5))
     for i in range(p):
         for j in range(n):
             world = PushTWorld()
@@ -29,7 +29,10 @@ def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray) -> np.ndarray
             for k, a in enumerate(actions_rel[i, j]):
                 px, py = agent.position
                 world.step_to_target(px + RELATIVE_ACTION_SCALE * float(a[0]), py + RELATIVE_ACTION_SCALE * float(a[1]))
-                out[i, j, k] = world.get_sim_state()[:5]
+                if every_step:  # reading the state costs ~12% of a step: only when it is used
+                    out[i, j, k] = world.get_sim_state()[:5]
+            if not every_step:
+                out[i, j, 0] = world.get_sim_state()[:5]
     return out
 
 
@@ -37,10 +40,8 @@ def rollout_costs(snapshots: np.ndarray, goals: np.ndarray, actions_rel: np.ndar
                   pos_scale: float, angle_scale: float, over: str = "last") -> np.ndarray:
     """(P, 10), (P, >=5), (P, N, T, 2) -> (P, N) ``pos_error / pos_scale + angle_error / angle_scale``
     after the last step (``over="last"``) or at the best step (``"min"``)."""
-    states = rollout_states(snapshots, actions_rel)
-    if over == "last":
-        states = states[:, :, -1:]
-    elif over != "min":
+    if over not in ("last", "min"):
         raise ValueError(f"over must be 'last' or 'min', got {over!r}")
+    states = rollout_states(snapshots, actions_rel, every_step=over == "min")
     pos, ang = goal_errors(states, np.asarray(goals)[:, None, None, :5])
     return (pos / pos_scale + ang / angle_scale).min(axis=-1)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from wag_plan.atomic_io import write_json_atomic
+from wag_plan.device import apply_threads
 from wag_plan.encoders.protocol import SLOT_NAMES
 
 @torch.inference_mode()
@@ -92,7 +93,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
 
 
 def _run(args: argparse.Namespace) -> int:
-    torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     result = probe_predictor(args.predictor, args.data, args.windows, args.seed, args.split, args.readout_frames,
                              args.readout_ridge)
     print(f"{'token':12s} {'pred_mse':>10s} {'copy_mse':>10s} {'action_effect':>14s}")
