@@ -41,6 +41,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert provenance["evaluate_cem_policy_trust"]["cost"]["proposal_weight"] == 3.0
     assert provenance["evaluate_oracle_cem_policy"]["model"] == "oracle"
     assert provenance["predictor"]["training_log"]["predictor_config"]["pred_len"] == 5
+    assert provenance["predictor"]["training_log"]["predictor_config"]["lambda_mask"] == 0.0
     assert provenance["versions"]["torch"] == torch.__version__
     # The shipped files load with weights_only=True.
     torch.load(ckpt / "wag.pt", weights_only=True)
