@@ -150,3 +150,11 @@ def test_slot_cache_resolution_and_checks(tmp_path: Path) -> None:
     (second / "meta.json").write_text(json.dumps({"encoder_hash": "secondhash"}))
     with pytest.raises(ValueError, match="exactly one complete slot cache"):
         resolve_slots_hash(root, "auto")
+
+
+def test_windows_refuse_a_slot_array_of_another_length(tmp_path: Path) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=1, length=40)
+    stats = NormStats.from_dataset_meta(json.loads((root / "meta.json").read_text()), 5)
+    cache = open_slot_cache(root, FAKE_HASH, 4, 128)
+    with pytest.raises(ValueError, match="slot cache holds 79 rows, the split 80"):
+        SplitWindows(root, "train", cache["train"][:-1], n_frames=6, frameskip=5, stats=stats)

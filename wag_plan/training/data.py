@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wag_plan.data.format import open_split
 from wag_plan.data.windows import action_blocks, frame_rows, window_starts
 from wag_plan.encoders.slot_cache import load_slot_cache
 from wag_plan.model.normalization import NormStats
@@ -71,23 +72,19 @@ class SplitWindows:
 
     def __init__(self, data_dir: Path, split: str, slots: np.ndarray, n_frames: int, frameskip: int,
                  stats: NormStats) -> None:
-        folder = data_dir / split
+        # open_split validates every per-step array against episode_ends and meta.json.
+        rows = open_split(data_dir, split)
+        if slots.shape[0] != rows.n_steps:
+            raise ValueError(f"{split}: the slot cache holds {slots.shape[0]} rows, the split {rows.n_steps}; "
+                             "re-run `wag-plan encode` on this dataset")
         self.slots = slots
-        self.proprio = np.load(folder / "proprio.npy", mmap_mode="r")
-        self.action_rel = np.load(folder / "action_rel.npy", mmap_mode="r")
-        episode_ends = np.load(folder / "episode_ends.npy")
-        rows = self.proprio.shape[0]
-        for name, array, expected in (("slots", self.slots, (rows, *slots.shape[1:])), ("proprio.npy", self.proprio,
-                                      (rows, 4)), ("action_rel.npy", self.action_rel, (rows, 2))):
-            if array.shape != expected:
-                raise ValueError(f"{split}/{name}: expected shape {expected}, got {array.shape}")
-        if len(episode_ends) == 0 or int(episode_ends[-1]) != rows:
-            raise ValueError(f"{split}/episode_ends.npy must end at the row count {rows}")
+        self.proprio = rows.proprio
+        self.action_rel = rows.action_rel
         self.split = split
         self.n_frames = n_frames
         self.frameskip = frameskip
         self.stats = stats
-        self.starts = window_starts(episode_ends, n_frames, frameskip)
+        self.starts = window_starts(rows.episode_ends, n_frames, frameskip)
 
     def __len__(self) -> int:
         return len(self.starts)
