@@ -9,8 +9,9 @@ and batch for every model; the JSON also extrapolates to a full epoch of a
 CPU, the growth of the peak RSS over the process's own baseline (taken after
 building the model, the optimizer and the data), on GPU
 ``torch.cuda.max_memory_allocated``. ``rollout_ms`` is the median latency of one
-planning call: 300 candidates x 5 steps from a shared history of 3 frames,
-under ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all
+planning call: 300 candidates x 5 steps from a shared history of 3 frames, only
+the last frame read out (``final_only``, as the planner's last-step cost asks;
+``_all_steps``: every frame read out, the baseline), under ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all
 threads, which a busy shared machine inflates less than the wall time). The
 ``_bf16`` figures run the same call with bfloat16 weights and inputs
 (``wag-plan evaluate --precision bfloat16``); ``--rollout-only`` measures just the
@@ -92,16 +93,18 @@ def train_worker(name: str, batches: int, device: torch.device) -> dict[str, Any
 
 
 def rollout_ms(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
-               horizon: int = 5, shared_history: bool = True, dtype: torch.dtype = torch.float32) -> float:
+               horizon: int = 5, shared_history: bool = True, dtype: torch.dtype = torch.float32,
+               final_only: bool = True) -> float:
     """Median wall-clock latency of one planning rollout call (ms)."""
-    return rollout_timing(config, device, repeats, candidates, horizon, shared_history, dtype)[0]
+    return rollout_timing(config, device, repeats, candidates, horizon, shared_history, dtype, final_only)[0]
 
 
 def rollout_timing(config: WagConfig | CJepaConfig, device: torch.device, repeats: int, candidates: int = 300,
                    horizon: int = 5, shared_history: bool = True,
-                   dtype: torch.dtype = torch.float32) -> tuple[float, float]:
+                   dtype: torch.dtype = torch.float32, final_only: bool = True) -> tuple[float, float]:
     """Median wall-clock and CPU (all threads) time of one planning rollout call, in ms
-    (``dtype``: the predictor's weights and inputs, as ``wag-plan evaluate --precision``)."""
+    (``dtype``: the predictor's weights and inputs, as ``wag-plan evaluate --precision``;
+    ``final_only``: read out the last frame only, as the planner does with its last-step cost)."""
     torch.manual_seed(0)
     model = build_predictor(config).to(device, dtype).eval()
     b = 1 if shared_history else candidates
@@ -114,7 +117,7 @@ def rollout_timing(config: WagConfig | CJepaConfig, device: torch.device, repeat
             if device.type == "cuda":
                 torch.cuda.synchronize()
             start, cpu_start = time.perf_counter(), time.process_time()
-            model.rollout(*history, actions)
+            model.rollout(*history, actions, final_only=final_only)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             if i >= 3:  # the first calls warm up
@@ -166,12 +169,16 @@ def main() -> int:
     if args.rollout_only:
         # Both precisions interleaved in one run, so that machine load affects them alike.
         shipped = WagConfig(pred_len=5, action_edges="all")
-        pairs = {"rollout_ms": [], "rollout_ms_bf16": [], "rollout_ms_shipped": [], "rollout_ms_shipped_bf16": []}
+        runs = (("rollout_ms", WagConfig(), torch.float32, True), ("rollout_ms_bf16", WagConfig(), torch.bfloat16, True),
+                ("rollout_ms_shipped", shipped, torch.float32, True),
+                ("rollout_ms_shipped_bf16", shipped, torch.bfloat16, True),
+                # Every frame read out (what a caller of rollout() gets by default), the baseline.
+                ("rollout_ms_all_steps", WagConfig(), torch.float32, False),
+                ("rollout_ms_shipped_all_steps", shipped, torch.float32, False))
+        pairs: dict[str, list[float]] = {key: [] for key, *_ in runs}
         for _ in range(3):
-            for key, cfg, dt in (("rollout_ms", WagConfig(), torch.float32), ("rollout_ms_bf16", WagConfig(), torch.bfloat16),
-                                 ("rollout_ms_shipped", shipped, torch.float32),
-                                 ("rollout_ms_shipped_bf16", shipped, torch.bfloat16)):
-                pairs[key].append(rollout_ms(cfg, device, args.repeats, dtype=dt))
+            for key, cfg, dt, final_only in runs:
+                pairs[key].append(rollout_ms(cfg, device, args.repeats, dtype=dt, final_only=final_only))
         result = {"device": args.device, "torch_threads": torch.get_num_threads(),
                   "load_average_1min": os.getloadavg()[0],
                   **{key: statistics.median(values) for key, values in pairs.items()}}
@@ -194,6 +201,7 @@ def main() -> int:
         "cjepa_peak_mib": cjepa["peak_mib"],
         "rollout_ms": rollout_wall,
         "rollout_cpu_ms": rollout_cpu,
+        "rollout_ms_all_steps": rollout_ms(WagConfig(), device, args.repeats, final_only=False),
         "speedup": cjepa["epoch_s"] / wag["epoch_s"],
         "memory_ratio": cjepa["peak_mib"] / max(wag["peak_mib"], 1e-9),
         "wag_mlp_width": WagConfig().mlp_width,

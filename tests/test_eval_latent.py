@@ -155,3 +155,45 @@ def test_bfloat16_rollouts_stay_close_to_float32_and_return_float32():
     assert next(predictor.parameters()).dtype == torch.float32  # the original predictor is untouched
     with pytest.raises(ValueError, match="rollout_dtype"):
         EncoderPredictorModel(StateEncoder(), predictor, stats, torch.device("cpu"), rollout_dtype=torch.float16)
+
+
+class FinalOnlySpy(KinematicStubModel):
+    """The stub, recording the ``final_only`` hint of every rollout call."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.final_only: set[bool] = set()
+
+    def rollout(self, history, history_actions, candidates, final_only=False):
+        self.final_only.add(final_only)
+        return super().rollout(history, history_actions, candidates, final_only)
+
+
+def test_the_agent_asks_only_for_the_steps_its_cost_reads(request_with_state):
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    budget = PlannerConfig(num_samples=20, num_elites=4, iterations=2)
+    last, best = FinalOnlySpy(), FinalOnlySpy()
+    _agent(last, budget=budget).plan(request_with_state, 1)
+    LatentPlanningAgent(best, lambda seed: make_planner("cem", budget, seed),
+                        LatentCost(LatentCostConfig(cost_over="min")), PROTOCOL, RuntimeConfig()).plan(request_with_state, 1)
+    assert last.final_only == {True} and best.final_only == {False}
+
+
+def test_the_adapter_returns_the_final_frame_of_the_full_rollout():
+    from wag_plan.encoders import StateEncoder
+    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.model import NormStats, WagConfig, build_predictor
+
+    torch.manual_seed(0)
+    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4)
+    model = EncoderPredictorModel(StateEncoder(), build_predictor(WagConfig(pred_len=5)).eval(), stats,
+                                  torch.device("cpu"))
+    history = LatentState(torch.randn(1, 3, 4, 128), torch.randn(1, 3, 4))
+    actions, candidates = torch.randn(1, 2, 10), torch.randn(16, 5, 10)
+    with torch.inference_mode():
+        full = model.rollout(history, actions, candidates)
+        final = model.rollout(history, actions, candidates, final_only=True)
+    assert final.slots.shape == (16, 1, 4, 128)
+    torch.testing.assert_close(final.slots, full.slots[:, -1:])
+    torch.testing.assert_close(final.proprio, full.proprio[:, -1:])

@@ -84,6 +84,18 @@ def test_cjepa_causal_attention_keeps_frames_causal() -> None:
 
 
 @pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
+def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> None:
+    model = _models()[index]
+    history = _history(7, horizon=5)
+    with torch.inference_mode():
+        full = model.rollout(*history)
+        final = model.rollout(*history, final_only=True)
+    assert final.slots.shape == (7, 1, 4, DIM) and final.proprio.shape == (7, 1, 4)
+    torch.testing.assert_close(final.slots, full.slots[:, -1:])
+    torch.testing.assert_close(final.proprio, full.proprio[:, -1:])
+
+
+@pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
 def test_a_shared_history_equals_a_repeated_one(index: int) -> None:
     model = _models()[index]
     slots, proprio, actions, candidates = _history(1, horizon=4)

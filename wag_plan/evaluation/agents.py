@@ -150,12 +150,13 @@ class LatentPlanningAgent:
         ``rollout_chunk`` candidates that may span problems.
         """
         chunk = self._chunk()
+        final_only = self.cost.config.cost_over == "last"  # the cost reads no other step
 
         def per_problem(flat: Tensor, p: int, n: int) -> Tensor:
             out = []
             for i in range(p):
                 hist = LatentState(history.slots[i:i + 1], history.proprio[i:i + 1])
-                pred = self.model.rollout(hist, hist_actions[i:i + 1], flat[i * n:(i + 1) * n])
+                pred = self.model.rollout(hist, hist_actions[i:i + 1], flat[i * n:(i + 1) * n], final_only=final_only)
                 target = LatentState(goal.slots[i:i + 1], goal.proprio[i:i + 1])  # broadcasts over n
                 out.append(self.cost.of_rollout(pred, target))
             return torch.cat(out)
@@ -166,7 +167,7 @@ class LatentPlanningAgent:
                 r1 = min(r0 + size, p * n)
                 problem = torch.arange(r0, r1, device=flat.device) // n
                 hist = LatentState(history.slots[problem], history.proprio[problem])
-                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1])
+                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1], final_only=final_only)
                 out.append(self.cost.of_rollout(pred, LatentState(goal.slots[problem], goal.proprio[problem])))
             return torch.cat(out)
 

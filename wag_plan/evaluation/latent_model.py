@@ -96,10 +96,11 @@ class EncoderPredictorModel:
         return raw.reshape(*raw.shape[:-1], self.frameskip, 2)
 
     # --- dynamics ---------------------------------------------------------------------------
-    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
+    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor,
+                final_only: bool = False) -> LatentState:
         dt = self.rollout_dtype
         out = self._rollout_predictor.rollout(history.slots.to(dt), history.proprio.to(dt), history_actions.to(dt),
-                                              candidates.to(dt))
+                                              candidates.to(dt), final_only=final_only)
         return LatentState(out.slots.to(torch.float32), out.proprio.to(torch.float32))
 
     # --- for videos ---------------------------------------------------------------------------

@@ -172,9 +172,12 @@ class LatentWorldModel(Protocol):
         """z-scored tokens (..., 2 f) -> raw relative actions (..., frameskip, 2) float64."""
         ...
 
-    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
+    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor,
+                final_only: bool = False) -> LatentState:
         """history (B, T_h, ...), history_actions (B, T_h - 1, 2 f) z-scored, candidates (B, H, 2 f)
-        z-scored -> predicted LatentState (B, H, ...) (step k after candidate block k)."""
+        z-scored -> predicted LatentState (B, H, ...) (step k after candidate block k).
+        ``final_only``: the caller reads only step H; a model may then return (B, 1, ...) and skip
+        the read-out of the others (returning all H is also correct)."""
         ...
 
 

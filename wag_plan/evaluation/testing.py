@@ -62,7 +62,9 @@ class KinematicStubModel:
         raw = (tokens.double() * self.std + self.mean).cpu().numpy()
         return raw.reshape(*raw.shape[:-1], self.frameskip, 2)
 
-    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor) -> LatentState:
+    def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor,
+                final_only: bool = False) -> LatentState:
+        # Always returns every step: ``final_only`` is a hint the protocol lets a model ignore.
         self.rollout_calls.append(int(candidates.shape[0]))
         b, h, _ = candidates.shape
         rel = (candidates * self.std + self.mean).reshape(b, h, self.frameskip, 2)

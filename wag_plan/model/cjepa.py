@@ -89,11 +89,13 @@ class CJepaPredictor(LatentPredictor):
         return self.slot_head(future[:, :, :n_slots]), self.proprio_head(future[:, :, n_slots])
 
     def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
-                      next_actions: Tensor) -> tuple[Tensor, Tensor]:
+                      next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         batch = next_actions.shape[0]
         actions = torch.cat([history_actions.expand(batch, -1, -1), next_actions[:, :1]], dim=1)
         tokens = self.tokenizer(history_slots, history_proprio, actions)
-        return self._read_future(self._attend(tokens, next_actions))
+        slots, proprio = self._read_future(self._attend(tokens, next_actions))
+        # Every future frame attends to every other, so all are computed; only the read-out is cut.
+        return (slots[:, -1:], proprio[:, -1:]) if final_only else (slots, proprio)
 
     def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
         c = self.config

@@ -13,6 +13,9 @@ A history with batch 1 is shared by all B candidates (what a planner has) and
 is encoded once. Predictors cover ``max_chunk`` frames in one pass; past it the
 rollout slides the history window onto the latest T_h frames (predicted ones
 included) and goes on. Differentiable unless run under ``torch.no_grad``.
+With ``final_only=True`` only the last frame is read out (horizon 1 in the
+result): a planner scoring the last step needs no more, and the read-out heads
+of the other frames are about an eighth of a rollout's arithmetic.
 """
 
 from __future__ import annotations
@@ -156,17 +159,19 @@ class LatentPredictor(nn.Module):
         return self.config.pred_len
 
     def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
-                      next_actions: Tensor) -> tuple[Tensor, Tensor]:
+                      next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         """Same inputs as ``rollout`` (next_actions: (B, steps, 10), steps <= max_chunk).
-        Returns predicted slots (B, steps, n_slots, dim) and z-scored proprio (B, steps, 4)."""
+        Returns predicted slots (B, steps, n_slots, dim) and z-scored proprio (B, steps, 4);
+        with ``final_only`` only the last step's (B, 1, ...)."""
         raise NotImplementedError
 
     def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
         raise NotImplementedError
 
     def rollout(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
-                candidate_actions: Tensor) -> Rollout:
-        """Predict the H = candidate_actions.shape[1] frames after the last history frame (see module doc)."""
+                candidate_actions: Tensor, final_only: bool = False) -> Rollout:
+        """Predict the H = candidate_actions.shape[1] frames after the last history frame, or with
+        ``final_only`` only the H-th (see module doc)."""
         batch = check_rollout_inputs(self.config, history_slots, history_proprio, history_actions, candidate_actions)
         horizon = candidate_actions.shape[1]
         chunk = self.max_chunk or horizon
@@ -178,9 +183,13 @@ class LatentPredictor(nn.Module):
         while done < horizon:
             steps = min(chunk, horizon - done)
             next_actions = candidate_actions[:, done: done + steps]
-            chunk_slots, chunk_proprio = self.predict_chunk(slots, proprio, actions, next_actions)
-            predicted_slots.append(chunk_slots)
-            predicted_proprio.append(chunk_proprio)
+            last_chunk = done + steps == horizon
+            # Earlier chunks are read out in full: their frames become the next history.
+            chunk_slots, chunk_proprio = self.predict_chunk(slots, proprio, actions, next_actions,
+                                                            final_only=final_only and last_chunk)
+            if not final_only or last_chunk:
+                predicted_slots.append(chunk_slots)
+                predicted_proprio.append(chunk_proprio)
             done += steps
             if done < horizon:
                 # Slide: the latest T_h frames (predicted ones included) become the history; their

@@ -64,13 +64,13 @@ class WagPredictor(LatentPredictor):
         n_slots = self.config.n_slots
         return self.projection_head(memories[..., :n_slots, :]), self.proprio_head(memories[..., n_slots, :])
 
-    def _future(self, last_memory: Tensor, next_actions: Tensor) -> tuple[Tensor, Tensor]:
+    def _future(self, last_memory: Tensor, next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         """next_actions: (batch, steps, 10), block k leads to future frame k."""
         memories = self.future_predictor(last_memory, self.tokenizer.action_encoder(next_actions))
-        return self.read_out(memories)
+        return self.read_out(memories[:, -1:] if final_only else memories)
 
     def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
-                      next_actions: Tensor) -> tuple[Tensor, Tensor]:
+                      next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         history_len = self.config.history_len
         frames = []
         for t in range(history_len):
@@ -79,7 +79,7 @@ class WagPredictor(LatentPredictor):
             action = history_actions[:, t] if t < history_len - 1 else next_actions[:, 0]
             frames.append(self.tokenizer(history_slots[:, t], history_proprio[:, t], action))
         memories = self.encoder(frames, [self.graph_constructor(frame) for frame in frames])
-        return self._future(memories[-1], next_actions)
+        return self._future(memories[-1], next_actions, final_only)
 
     def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
         """Training losses of a window batch (Algorithm 1, one iteration)."""
