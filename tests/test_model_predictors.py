@@ -93,6 +93,8 @@ def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> Non
     assert final.slots.shape == (7, 1, 4, DIM) and final.proprio.shape == (7, 1, 4)
     torch.testing.assert_close(final.slots, full.slots[:, -1:])
     torch.testing.assert_close(final.proprio, full.proprio[:, -1:])
+    with pytest.raises(ValueError, match="every predicted frame"):
+        model.rollout_tokens(final)
 
 
 @pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])

@@ -94,7 +94,7 @@ class CJepaPredictor(LatentPredictor):
         actions = torch.cat([history_actions.expand(batch, -1, -1), next_actions[:, :1]], dim=1)
         tokens = self.tokenizer(history_slots, history_proprio, actions)
         slots, proprio = self._read_future(self._attend(tokens, next_actions))
-        # Every future frame attends to every other, so all are computed; only the read-out is cut.
+        # Every future frame attends to every other, so all are computed and read out; C-JEPA saves nothing.
         return (slots[:, -1:], proprio[:, -1:]) if final_only else (slots, proprio)
 
     def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:

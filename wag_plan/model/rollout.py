@@ -35,8 +35,8 @@ from wag_plan.model.tokens import FrameTokenizer
 class Rollout:
     """Predicted future frames.
 
-    slots:   (batch, horizon, n_slots, dim) predicted slot latents (slot space)
-    proprio: (batch, horizon, 4) predicted proprio, z-scored
+    slots:   (batch, horizon, n_slots, dim) predicted slot latents (slot space); horizon 1 with final_only
+    proprio: (batch, horizon, 4) predicted proprio, z-scored; horizon 1 with final_only
     candidate_actions: (batch, horizon, 10) the z-scored blocks the rollout was given
     The full token tensor, when needed: ``predictor.rollout_tokens(rollout)``.
     """
@@ -207,5 +207,8 @@ class LatentPredictor(nn.Module):
         of ``rollout`` so that planning does not pay for it.
         """
         blocks = rollout.candidate_actions
+        if rollout.slots.shape[1] != blocks.shape[1]:
+            raise ValueError(f"rollout_tokens needs every predicted frame: the rollout holds {rollout.slots.shape[1]} "
+                             f"of {blocks.shape[1]} (made with final_only=True?)")
         following = torch.cat([blocks[:, 1:], torch.zeros_like(blocks[:, :1])], dim=1)
         return self.tokenizer(rollout.slots, rollout.proprio, following)
