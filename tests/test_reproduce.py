@@ -14,8 +14,8 @@ TINY = ["--episodes", "3", "--val-episodes", "2", "--episode-steps", "60", "--en
         "--eval-samples", "20", "--eval-iterations", "2", "--device", "cpu", "--workers", "1"]
 
 
-def _reproduce(out: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "wag_plan", "reproduce", "--out", str(out), *TINY],
+def _reproduce(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "wag_plan", "reproduce", "--out", str(out), *TINY, *extra],
                           capture_output=True, text=True, timeout=600)
 
 
@@ -50,3 +50,12 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
     assert second.stdout.count("done earlier, skipped") == 13
+
+    # --rerun-from runs that stage and the later ones again; their old outputs are kept aside.
+    third = _reproduce(out, "--rerun-from", "evaluate-policy")
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert third.stdout.count("done earlier, skipped") == 10
+    assert len(list((out / "superseded").glob("*/eval-policy/results.json"))) == 1
+    assert (out / "eval-policy" / "results.json").is_file()
+    unknown = _reproduce(out, "--rerun-from", "nonsense")
+    assert unknown.returncode == 2 and "unknown stage 'nonsense'" in unknown.stderr

@@ -9,15 +9,20 @@ policy alone; CEM from the policy in a trust region; and the oracle, the true
 simulator, with CEM from the policy: the planner's ceiling), and its
 ``provenance.json`` written.
 
-Two predictor settings differ from the paper's PushT table, both measured
-(README, World model): T_p = 5 (the planning horizon; with the paper's 3 the
-rollout past step 3 is untrained and the planner exploits it) and
+Three predictor settings differ from the paper's PushT table, all measured
+(README, Results): T_p = 5 (the planning horizon; with the paper's 3 the
+rollout past step 3 is untrained and the planner exploits it),
 ``--action-edges all`` (with the paper's pure KNN graph the slots rarely pick
-the action token, and val loss is twice as high).
+the action token, and val loss is twice as high) and ``--lambda-mask 0``
+(without the masked-state loss the future val loss is lower and every WaG
+planner succeeds more often).
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
 its command line and wall time). Rerunning the same command skips finished
 stages and restarts an interrupted one with its own ``--resume``.
+``--rerun-from STAGE`` runs STAGE and every later one again (after a change to
+their flags): their records are dropped and their outputs moved, not deleted,
+to ``OUT/superseded/<time>/``.
 """
 
 from __future__ import annotations
@@ -78,6 +83,7 @@ class Stage:
     argv: list[str]
     resume_flag: str | None = None  # flag that makes the command continue an interrupted run
     resume_marker: Path | None = None  # the file or folder an interrupted run leaves to resume from
+    outputs: tuple[Path, ...] = ()  # what it writes; moved aside by --rerun-from
 
 
 class StageLog:
@@ -93,6 +99,10 @@ class StageLog:
     def record(self, name: str, **fields: Any) -> None:
         self.entries.setdefault(name, {}).update(fields)
         write_json_atomic(self.path, self.entries)
+
+    def forget(self, name: str) -> None:
+        if self.entries.pop(name, None) is not None:
+            write_json_atomic(self.path, self.entries)
 
 
 def _paths(out: Path) -> dict[str, Path]:
@@ -127,23 +137,25 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                        model: str = cfg.predictor) -> Stage:
         return Stage(name, ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", model,
                             *planner, "--episodes", str(cfg.eval_episodes), "--out", str(results),
-                            "--device", cfg.device, "--no-progress", *planner_budget], None)
+                            "--device", cfg.device, "--no-progress", *planner_budget], None, outputs=(results,))
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
                           "--seed", str(cfg.seed), "--episodes", str(cfg.episodes),
                           "--val-episodes", str(cfg.val_episodes), "--episode-steps", str(cfg.episode_steps),
-                          "--no-progress"], "--resume", p["data"] / ".partial"),
+                          "--no-progress"], "--resume", p["data"] / ".partial", outputs=(p["data"],)),
         Stage("data-stats", ["data-stats", str(p["data"]), "--json", str(p["data_stats"]),
-                             "--preview", str(out / "data_preview.png")], None),
+                             "--preview", str(out / "data_preview.png")], None,
+              outputs=(p["data_stats"], out / "data_preview.png")),
         Stage("train-encoder", ["train-encoder", "--data", str(p["data"]), "--out", str(p["encoder"]),
                                 "--kind", cfg.encoder_kind, "--minutes", str(cfg.encoder_minutes),
                                 "--device", cfg.device, "--seed", str(cfg.seed)],
-              "--resume", p["encoder"].with_name(p["encoder"].name + ".state.pt")),
+              "--resume", p["encoder"].with_name(p["encoder"].name + ".state.pt"),
+              outputs=(p["encoder"], p["encoder"].with_name(p["encoder"].name + ".state.pt"))),
         Stage("encoder-report", ["encoder-report", "--checkpoint", str(p["encoder"]), "--data", str(p["data"]),
                                  "--json", str(p["encoder_report"]), "--png", str(out / "encoder_report.png")],
-              None),
+              None, outputs=(p["encoder_report"], out / "encoder_report.png")),
         Stage("encode", ["encode", "--data", str(p["data"]), "--checkpoint", str(p["encoder"]),
-                         "--device", cfg.device], None),
+                         "--device", cfg.device], None, outputs=(p["data"] / "slots",)),
         Stage("train", ["train", "--data", str(p["data"]), "--predictor", cfg.predictor,
                         "--out", str(p["predictor_run"]), "--epochs", str(cfg.predictor_epochs),
                         "--batch-size", str(cfg.predictor_batch_size),
@@ -151,14 +163,14 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--seed", str(cfg.seed), "--pred-len", str(cfg.pred_len),
                         "--lambda-mask", str(cfg.lambda_mask), "--no-progress",
                         *(["--action-edges", cfg.action_edges] if cfg.predictor == "wag" else [])],
-              "--resume", p["predictor_run"] / "last.pt"),
+              "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
                                  "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
                                  "--device", cfg.device,
                                  "--seed", str(cfg.seed), "--no-progress"],
-              "--resume", p["proposal_run"] / "last.pt"),
+              "--resume", p["proposal_run"] / "last.pt", outputs=(p["proposal_run"],)),
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
-                                  "--out", str(ckpt / "episodes.npz")], None),
+                                  "--out", str(ckpt / "episodes.npz")], None, outputs=(ckpt / "episodes.npz",)),
         evaluate_stage("evaluate", [], p["eval"], budget),
         evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
         evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
@@ -258,10 +270,33 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
     return path
 
 
-def run(cfg: ReproduceConfig, out: Path, command: list[str]) -> Path:
+def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path:
+    """Forget stage ``first`` and every later one (and the assembly, if it comes after ``first``);
+    move their outputs to OUT/superseded/<time>/ so that nothing is lost. Returns that folder."""
+    names = [stage.name for stage in stages]
+    if first not in names:
+        raise ValueError(f"--rerun-from: unknown stage {first!r}; the stages are {names}")
+    index = names.index(first)
+    target = out / "superseded" / time.strftime("%Y%m%d-%H%M%S")
+    for stage in stages[index:]:
+        for path in stage.outputs:
+            if path.exists():
+                destination = target / path.relative_to(out)
+                destination.parent.mkdir(parents=True, exist_ok=True)
+                path.rename(destination)
+        log.forget(stage.name)
+    if index <= names.index("evaluate"):  # the checkpoint is assembled just before "evaluate"
+        log.forget("assemble")
+    return target
+
+
+def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | None = None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     log = StageLog(out / STAGES_FILE)
     stages = pipeline_stages(cfg, out)
+    if rerun_from is not None:
+        moved = supersede(stages, rerun_from, log, out)
+        print(f"[reproduce] rerunning from {rerun_from}; earlier outputs of those stages in {moved}", flush=True)
     for stage in stages:
         if stage.name == "evaluate" and log.status("assemble") != "finished":
             assemble_checkpoint(cfg, out)
@@ -308,6 +343,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
     p.add_argument("--eval-iterations", type=int, default=None, help="CEM iterations (default: the protocol's 30)")
     p.add_argument("--device", default=defaults.device)
+    p.add_argument("--rerun-from", metavar="STAGE",
+                   help="run STAGE and all later stages again (their old outputs go to OUT/superseded/)")
     p.set_defaults(func=_main)
 
 
@@ -323,8 +360,13 @@ def _main(args: argparse.Namespace) -> int:
                           eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                           eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
                           device=args.device)
+    names = [stage.name for stage in pipeline_stages(cfg, args.out)]
+    if args.rerun_from is not None and args.rerun_from not in names:
+        print(f"wag-plan reproduce: --rerun-from: unknown stage {args.rerun_from!r}; the stages are {names}",
+              file=sys.stderr)
+        return 2
     try:
-        run(cfg, args.out, ["wag-plan", *sys.argv[1:]])
+        run(cfg, args.out, ["wag-plan", *sys.argv[1:]], args.rerun_from)
     except StageFailed as err:
         print(f"wag-plan reproduce: {err}", file=sys.stderr)
         return 1
