@@ -59,3 +59,21 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert (out / "eval-policy" / "results.json").is_file()
     unknown = _reproduce(out, "--rerun-from", "nonsense")
     assert unknown.returncode == 2 and "unknown stage 'nonsense'" in unknown.stderr
+
+
+def test_rerun_from_train_forgets_it_the_later_stages_and_the_assembly(tmp_path: Path) -> None:
+    from wag_plan.reproduce import ReproduceConfig, StageLog, pipeline_stages, supersede
+
+    out = tmp_path / "run"
+    stages = pipeline_stages(ReproduceConfig(), out)
+    (out / "predictor").mkdir(parents=True)
+    (out / "predictor" / "best.pt").write_text("old")
+    (out / "data").mkdir()
+    log = StageLog(out / "stages.json")
+    for name in [stage.name for stage in stages] + ["assemble"]:
+        log.record(name, status="finished")
+    moved = supersede(stages, "train", log, out)
+    assert (moved / "predictor" / "best.pt").read_text() == "old" and not (out / "predictor").exists()
+    assert (out / "data").is_dir()  # collect comes before train: untouched
+    kept = set(json.loads((out / "stages.json").read_text()))
+    assert kept == {"collect", "data-stats", "train-encoder", "encoder-report", "encode"}
