@@ -59,6 +59,8 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert (out / "eval-policy" / "results.json").is_file()
     unknown = _reproduce(out, "--rerun-from", "nonsense")
     assert unknown.returncode == 2 and "unknown stage 'nonsense'" in unknown.stderr
+    fresh = _reproduce(tmp_path / "fresh", "--rerun-from", "nonsense")
+    assert fresh.returncode == 2 and not (tmp_path / "fresh").exists()  # refused before OUT is made
 
 
 def test_rerun_from_train_forgets_it_the_later_stages_and_the_assembly(tmp_path: Path) -> None:

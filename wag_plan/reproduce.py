@@ -61,7 +61,8 @@ class ReproduceConfig:
     pred_len: int = 5
     action_edges: str = "all"
     # The paper weighs its masked-state loss 1.0. Without it (0.0) the future val loss fell from 0.117
-    # to 0.092 and WaG + CEM rose from 16.0% to 24.7% on seeds 0 1 2 (README, "Predictor losses").
+    # to 0.092 and WaG + CEM rose from 16.0% to 24.7% on seeds 0 1 2 in a 20-minute trial (README,
+    # Results, item 8).
     lambda_mask: float = 0.0
     proposal_epochs: int = 10
     trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
@@ -75,6 +76,10 @@ class ReproduceConfig:
 
 class StageFailed(RuntimeError):
     """A stage's command exited non-zero; its own output says why."""
+
+
+class UnknownStage(ValueError):
+    """``--rerun-from`` named no stage of the pipeline."""
 
 
 @dataclass(frozen=True)
@@ -275,7 +280,7 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
     move their outputs to OUT/superseded/<time>/ so that nothing is lost. Returns that folder."""
     names = [stage.name for stage in stages]
     if first not in names:
-        raise ValueError(f"--rerun-from: unknown stage {first!r}; the stages are {names}")
+        raise UnknownStage(f"--rerun-from: unknown stage {first!r}; the stages are {names}")
     index = names.index(first)
     target = out / "superseded" / time.strftime("%Y%m%d-%H%M%S")
     for stage in stages[index:]:
@@ -291,12 +296,12 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
 
 
 def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | None = None) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
     log = StageLog(out / STAGES_FILE)
     stages = pipeline_stages(cfg, out)
-    if rerun_from is not None:
+    if rerun_from is not None:  # before OUT is created: an unknown stage leaves nothing behind
         moved = supersede(stages, rerun_from, log, out)
         print(f"[reproduce] rerunning from {rerun_from}; earlier outputs of those stages in {moved}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
     for stage in stages:
         if stage.name == "evaluate" and log.status("assemble") != "finished":
             assemble_checkpoint(cfg, out)
@@ -360,13 +365,11 @@ def _main(args: argparse.Namespace) -> int:
                           eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                           eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
                           device=args.device)
-    names = [stage.name for stage in pipeline_stages(cfg, args.out)]
-    if args.rerun_from is not None and args.rerun_from not in names:
-        print(f"wag-plan reproduce: --rerun-from: unknown stage {args.rerun_from!r}; the stages are {names}",
-              file=sys.stderr)
-        return 2
     try:
         run(cfg, args.out, ["wag-plan", *sys.argv[1:]], args.rerun_from)
+    except UnknownStage as err:
+        print(f"wag-plan reproduce: {err}", file=sys.stderr)
+        return 2
     except StageFailed as err:
         print(f"wag-plan reproduce: {err}", file=sys.stderr)
         return 1
