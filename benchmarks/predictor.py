@@ -11,8 +11,9 @@ building the model, the optimizer and the data), on GPU
 ``torch.cuda.max_memory_allocated``. ``rollout_ms`` is the median latency of one
 planning call: 300 candidates x 5 steps from a shared history of 3 frames, only
 the last frame read out (``final_only``, as the planner's last-step cost asks;
-``_all_steps``: every frame read out, the baseline), under ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all
-threads, which a busy shared machine inflates less than the wall time). The
+``_all_steps``: every frame read out, the baseline), under
+``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all threads,
+which a busy shared machine inflates less than the wall time). The
 ``_bf16`` figures run the same call with bfloat16 weights and inputs
 (``wag-plan evaluate --precision bfloat16``); ``--rollout-only`` measures just the
 rollouts, float32 and bfloat16 interleaved. The load average is recorded beside

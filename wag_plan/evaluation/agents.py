@@ -150,7 +150,7 @@ class LatentPlanningAgent:
         ``rollout_chunk`` candidates that may span problems.
         """
         chunk = self._chunk()
-        final_only = self.cost.config.cost_over == "last"  # the cost reads no other step
+        final_only = self.cost.reads_last_step_only
 
         def per_problem(flat: Tensor, p: int, n: int) -> Tensor:
             out = []

@@ -27,12 +27,17 @@ class LatentCost:
         proprio = (predicted.proprio - goal.proprio).square().mean(dim=-1)
         return self.config.slot_weight * slot + self.config.proprio_weight * proprio
 
+    @property
+    def reads_last_step_only(self) -> bool:
+        """Whether ``of_rollout`` reads nothing but the last step (so a rollout may skip the others)."""
+        return self.config.cost_over == "last"
+
     def of_rollout(self, predicted: LatentState, goal: LatentState) -> Tensor:
         """predicted: slots (B, H, S, D), proprio (B, H, 4); goal: one step, (B or 1, ...) -> (B,).
 
         The cost of the last predicted step, or of the best one with ``cost_over="min"``.
         """
-        if self.config.cost_over == "last":
+        if self.reads_last_step_only:
             return self(predicted.take_time(-1), goal)
         per_step = [self(predicted.take_time(t), goal) for t in range(predicted.slots.shape[1])]
         return torch.stack(per_step, dim=-1).amin(dim=-1)
