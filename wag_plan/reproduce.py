@@ -73,6 +73,12 @@ class ReproduceConfig:
     eval_iterations: int | None = None
     device: str = "auto"
 
+    def __post_init__(self) -> None:
+        # Checked here, not only by the stage that uses them: that stage may run an hour in.
+        if self.lambda_mask < 0 or self.trust_region_weight < 0:
+            raise ValueError(f"--lambda-mask and --trust-region-weight must be >= 0, got {self.lambda_mask} and "
+                             f"{self.trust_region_weight}")
+
 
 class StageFailed(RuntimeError):
     """A stage's command exited non-zero; its own output says why."""
@@ -354,17 +360,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    cfg = ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
-                          val_episodes=args.val_episodes, episode_steps=args.episode_steps,
-                          encoder_kind=args.encoder_kind,
-                          encoder_minutes=args.encoder_minutes, predictor=args.predictor,
-                          predictor_epochs=args.predictor_epochs,
-                          predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
-                          pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                          proposal_epochs=args.proposal_epochs, trust_region_weight=args.trust_region_weight,
-                          eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
-                          eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
-                          device=args.device)
+    try:
+        cfg = _config_from_args(args)
+    except ValueError as err:
+        print(f"wag-plan reproduce: {err}", file=sys.stderr)
+        return 2
     try:
         run(cfg, args.out, ["wag-plan", *sys.argv[1:]], args.rerun_from)
     except UnknownStage as err:
@@ -374,3 +374,17 @@ def _main(args: argparse.Namespace) -> int:
         print(f"wag-plan reproduce: {err}", file=sys.stderr)
         return 1
     return 0
+
+
+def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
+    return ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
+                           val_episodes=args.val_episodes, episode_steps=args.episode_steps,
+                           encoder_kind=args.encoder_kind,
+                           encoder_minutes=args.encoder_minutes, predictor=args.predictor,
+                           predictor_epochs=args.predictor_epochs,
+                           predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
+                           pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
+                           proposal_epochs=args.proposal_epochs, trust_region_weight=args.trust_region_weight,
+                           eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
+                           eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
+                           device=args.device)
