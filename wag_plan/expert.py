@@ -73,16 +73,16 @@ class ExpertConfig:
     max_step_px: float = 25.0  # per-step PD target offset limit (DINO-WM pace, ~0.2 rel std)
     fine_step_px: float = 10.0  # slower pushes once the pose error is small
     fine_error: float = 45.0  # pose error below which the fine speed is also tried
-    push_horizon: int = 20  # simulated steps per candidate push
+    push_horizon: int = 30  # simulated steps per candidate push (longer pushes: more contact per walk)
     lever_px: float = 60.0  # px per radian in the pose error (20 px ~ pi/9 * 57)
-    standoff_px: float = 2.0  # gap between agent and T at the start of a push
-    clearance_px: float = 17.0  # agent centre to T distance kept while walking around it
+    standoff_px: float = 0.0  # gap between agent and T at the start of a push
+    clearance_px: float = 15.0  # agent centre to T distance kept while walking around it
     ring_nodes: int = 16  # waypoints on a circle around the block for path planning
     push_angles: tuple[float, ...] = (0.0,)  # push directions tried, relative to the inward normal (rad)
     follow_face: bool = True  # push direction turns with the block during a push
     pass_px: float = 28.0  # distance at which an intermediate waypoint counts as passed
-    arrive_px: float = 10.0  # distance to the standoff point at which the push starts
-    travel_weight: float = 3.0  # weight of walking steps against pushing steps in the score
+    arrive_px: float = 6.0  # distance to the standoff point at which the push starts
+    travel_weight: float = 6.0  # weight of walking steps against pushing steps in the score
     # Noise (all off by default).
     action_noise_px: float = 0.0  # Gaussian jitter added to every target (px)
     push_angle_noise: float = 0.0  # Gaussian jitter of the push direction (rad)
@@ -93,8 +93,8 @@ class ExpertConfig:
 
 
 # Noisy expert used by `wag-plan collect`.
-COLLECT_EXPERT = ExpertConfig(action_noise_px=3.0, push_angle_noise=0.08, detour_prob=0.03,
-                              random_segment_prob=0.03, candidate_dropout=0.15)
+COLLECT_EXPERT = ExpertConfig(action_noise_px=3.0, push_angle_noise=0.08, detour_prob=0.01,
+                              random_segment_prob=0.01, candidate_dropout=0.15)
 
 
 def pose_error(block: np.ndarray, target: np.ndarray, lever_px: float) -> float:

@@ -49,7 +49,7 @@ class ReproduceConfig:
 
     seed: int = 0
     workers: int = 2
-    episodes: int = 1000
+    episodes: int = 2000
     val_episodes: int = 150
     episode_steps: int = 200
     encoder_kind: str = "supervised"
@@ -57,7 +57,7 @@ class ReproduceConfig:
     predictor: str = "wag"
     predictor_epochs: int = 30
     predictor_batch_size: int = 256
-    predictor_minutes: float = 35.0
+    predictor_minutes: float = 45.0
     pred_len: int = 5
     action_edges: str = "all"
     # The paper weighs its masked-state loss 1.0. Without it (0.0) the future val loss fell from 0.117

@@ -33,9 +33,9 @@ SPLIT_STREAMS = {"train": 0, "val": 1}  # SeedSequence stream per split (2 is ex
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What `wag-plan collect` produces by default: 1000 train + 150 val episodes of 200 steps at 64 px."""
+    """What `wag-plan collect` produces by default: 2000 train + 150 val episodes of 200 steps at 64 px."""
 
-    episodes: int = 1000
+    episodes: int = 2000
     val_episodes: int = 150
     episode_steps: int = 200
     render_size: int = 64
