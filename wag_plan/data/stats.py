@@ -17,6 +17,13 @@ from wag_plan.data.windows import window_starts
 GOAL_OFFSET = 25  # env steps between an evaluation start and its goal (REFERENCE.md section 3)
 
 
+def nontrivial_goals(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Whether each goal needs the block moved: start, goal (n, 7) state rows -> (n,) bool, True where
+    the block moves at least 20 px or turns at least pi/9 between them."""
+    moved = np.hypot(*(goal[:, 2:4] - start[:, 2:4]).T) >= SUCCESS_POS_PX
+    return moved | (angle_distance(goal[:, 4], start[:, 4]) >= SUCCESS_ANGLE_RAD)
+
+
 def dataset_stats(root: str | os.PathLike, goal_offset: int = GOAL_OFFSET) -> dict[str, Any]:
     """Statistics over all splits.
 
@@ -41,9 +48,7 @@ def dataset_stats(root: str | os.PathLike, goal_offset: int = GOAL_OFFSET) -> di
         starts = window_starts(split.episode_ends, goal_offset + 1, 1)
         start, goal = state[starts], state[starts + goal_offset]
         windows += len(starts)
-        moved = np.hypot(*(goal[:, 2:4] - start[:, 2:4]).T) >= SUCCESS_POS_PX
-        turned = angle_distance(goal[:, 4], start[:, 4]) >= SUCCESS_ANGLE_RAD
-        nontrivial += int((moved | turned).sum())
+        nontrivial += int(nontrivial_goals(start, goal).sum())
         distances.append(goal_errors(start, goal)[0])
         actions.append(np.asarray(split.action_rel, dtype=np.float64))
         if split.contacts is None:
