@@ -54,6 +54,9 @@ class ReproduceConfig:
     episode_steps: int = 200
     encoder_kind: str = "supervised"
     encoder_minutes: float = 40.0
+    # The latest encoder weights, not the best attention-mask score: their slots locate the block
+    # within 14.8 px instead of 25.2 px (README, Object encoder).
+    encoder_keep: str = "last"
     predictor: str = "wag"
     predictor_epochs: int = 30
     predictor_batch_size: int = 256
@@ -159,7 +162,7 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               outputs=(p["data_stats"], out / "data_preview.png")),
         Stage("train-encoder", ["train-encoder", "--data", str(p["data"]), "--out", str(p["encoder"]),
                                 "--kind", cfg.encoder_kind, "--minutes", str(cfg.encoder_minutes),
-                                "--device", cfg.device, "--seed", str(cfg.seed)],
+                                "--keep", cfg.encoder_keep, "--device", cfg.device, "--seed", str(cfg.seed)],
               "--resume", p["encoder"].with_name(p["encoder"].name + ".state.pt"),
               outputs=(p["encoder"], p["encoder"].with_name(p["encoder"].name + ".state.pt"))),
         Stage("encoder-report", ["encoder-report", "--checkpoint", str(p["encoder"]), "--data", str(p["data"]),
@@ -337,6 +340,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episode-steps", type=int, default=defaults.episode_steps)
     p.add_argument("--encoder-kind", choices=("supervised", "unsupervised", "state"), default=defaults.encoder_kind)
     p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
+    p.add_argument("--encoder-keep", choices=("best", "last"), default=defaults.encoder_keep,
+                   help="encoder weights to use: the latest (default) or the best validation score")
     p.add_argument("--predictor", choices=("wag", "cjepa"), default=defaults.predictor)
     p.add_argument("--predictor-epochs", type=int, default=defaults.predictor_epochs)
     p.add_argument("--predictor-batch-size", type=int, default=defaults.predictor_batch_size)
@@ -380,7 +385,8 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
     return ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
                            val_episodes=args.val_episodes, episode_steps=args.episode_steps,
                            encoder_kind=args.encoder_kind,
-                           encoder_minutes=args.encoder_minutes, predictor=args.predictor,
+                           encoder_minutes=args.encoder_minutes, encoder_keep=args.encoder_keep,
+                           predictor=args.predictor,
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,

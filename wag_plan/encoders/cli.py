@@ -34,9 +34,9 @@ def _train(args: argparse.Namespace) -> int:
     if args.val_every:
         cfg = replace(cfg, val_every=args.val_every)
     info = train_slot_encoder(args.data, args.out, objective=args.kind, steps=args.steps, minutes=args.minutes,
-                              cfg=cfg, resume=args.resume, device=args.device)
+                              cfg=cfg, resume=args.resume, device=args.device, keep=args.keep)
     v = info["val"]
-    print(f"best checkpoint {args.out}: step {info['step']} ({info['train_s'] / 60:.1f} min) "
+    print(f"{args.keep} checkpoint {args.out}: step {info['step']} ({info['train_s'] / 60:.1f} min) "
           f"fg_ari {v['fg_ari']:.3f} iou agent {v['iou_agent']:.3f} block {v['iou_block']:.3f} "
           f"order {v['slot_order_consistency']:.3f}; trained {info['total_steps']} steps in all")
     return 0
@@ -74,7 +74,9 @@ def _encode(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train-encoder", help="train the object-centric slot encoder (or write the state one)")
     p.add_argument("--data", required=False, help="dataset folder (docs/FORMATS.md); not needed for --kind state")
-    p.add_argument("--out", required=True, help="checkpoint to write (best validation score)")
+    p.add_argument("--out", required=True, help="checkpoint to write (see --keep)")
+    p.add_argument("--keep", choices=("best", "last"), default="best",
+                   help="write the best-validation-score weights (default) or the latest ones to --out")
     p.add_argument("--kind", choices=("supervised", "unsupervised", "state"), default="supervised")
     p.add_argument("--minutes", type=float, help="wall-clock budget of this invocation")
     p.add_argument("--steps", type=int, help="total number of training steps")

@@ -1,8 +1,15 @@
 """Training loop of the slot encoder: time / step budget, validation, best checkpoint, resume.
 
 ``out`` receives the best checkpoint so far (by :func:`metrics.validation_score` on
-held-out val frames); ``out`` + ``.state.pt`` holds the latest model, optimiser and
-counters so ``resume=True`` continues where an interrupted run stopped.
+held-out val frames), or with ``keep="last"`` the latest validated one; ``out`` +
+``.state.pt`` holds the latest model, optimiser and counters so ``resume=True``
+continues where an interrupted run stopped.
+
+Why ``keep="last"`` exists (README, Object encoder): the validation score reads the
+attention masks, whose 32 x 32 grid caps it at about 0.85 within minutes, so its
+maximum is an early, noisy pick; the decoder's masks, drawn from the slots alone,
+keep improving to the end of the budget, and so does how precisely the slots
+locate the block.
 """
 
 from __future__ import annotations
@@ -91,13 +98,17 @@ def _val_rows(n: int, k: int) -> np.ndarray:
 def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "supervised",
                        steps: int | None = None, minutes: float | None = None,
                        cfg: TrainConfig = TrainConfig(), model_cfg: SlotEncoderConfig | None = None,
-                       resume: bool = False, device: str = "auto", progress: bool = True) -> dict[str, Any]:
+                       resume: bool = False, device: str = "auto", progress: bool = True,
+                       keep: str = "best") -> dict[str, Any]:
     """Train until ``steps`` total steps or ``minutes`` of wall clock (this call), whichever first.
 
-    Returns the training info of the best checkpoint (also stored in it under ``info``).
+    ``keep``: "best" (the best validation score) or "last" (the latest weights) goes to ``out``.
+    Returns the training info of that checkpoint (also stored in it under ``info``).
     """
     if steps is None and minutes is None:
         raise ValueError("give a budget: steps and/or minutes")
+    if keep not in ("best", "last"):
+        raise ValueError(f"keep must be 'best' or 'last', got {keep!r}")
     out = Path(out)
     state_path = out.with_name(out.name + STATE_SUFFIX)
     dev = resolve_device(device)
@@ -150,8 +161,9 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
                   f"iou agent {m['iou_agent']:.3f} block {m['iou_block']:.3f} goal {m['iou_goal_zone']:.3f} "
                   f"order {m['slot_order_consistency']:.3f} | decoder fg_ari {m['dec_fg_ari']:.3f} iou agent "
                   f"{m['dec_iou_agent']:.3f} block {m['dec_iou_block']:.3f} | mse {m['recon_mse']:.4f}")
-        if m["score"] > best_score:
-            best_score = m["score"]
+        improved = m["score"] > best_score
+        best_score = max(best_score, m["score"])
+        if improved or keep == "last":
             best_info = {"objective": objective, "step": step, "train_s": round(now_s, 1),
                          "train_cpu_s": round(now_cpu, 1),
                          "val": {k: v for k, v in m.items() if isinstance(v, (int, float, bool))},
@@ -193,7 +205,8 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         if step - last_val >= cfg.val_every:
             validate_and_save()
             last_val = step
-    if step != last_val or not history:
+    # keep="last" after a resume with nothing left to train still writes the latest weights to out.
+    if step != last_val or not history or (keep == "last" and not best_info):
         validate_and_save()
     bar.close()
     if not best_info:  # resumed run whose earlier best is still the best
