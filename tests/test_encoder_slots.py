@@ -111,3 +111,22 @@ def test_stale_cache_refused(data, tmp_path):
     (fake / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(StaleSlotCacheError, match="stale"):
         load_slot_cache(data, other.encoder_hash())
+
+
+def test_keep_last_writes_the_latest_weights_even_with_nothing_left_to_train(data, tmp_path):
+    out = tmp_path / "enc.pt"
+    cfg = TrainConfig(batch_size=8, val_every=3, val_frames=32, warmup_steps=2)
+    best = train_slot_encoder(data, out, steps=9, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False)
+    state = torch.load(tmp_path / "enc.pt.state.pt", weights_only=True)
+    scores = [e["score"] for e in state["history"]]
+    assert best["step"] == state["history"][int(np.argmax(scores))]["step"] < 9  # so "last" differs
+    # Resumed with a zero budget, --keep last replaces the best weights by the latest ones (step 9).
+    info = train_slot_encoder(data, out, minutes=0, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False,
+                              resume=True, keep="last")
+    last = torch.load(out, weights_only=True)
+    assert info["step"] == 9 and info["total_steps"] == 9
+    assert last["info"]["step"] == 9
+    for name, tensor in state["state_dict"].items():
+        assert torch.equal(last["state_dict"][name], tensor), name
+    with pytest.raises(ValueError, match="keep"):
+        train_slot_encoder(data, out, steps=1, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="first")
