@@ -54,8 +54,8 @@ class ReproduceConfig:
     episode_steps: int = 200
     encoder_kind: str = "supervised"
     encoder_minutes: float = 40.0
-    # The latest encoder weights, not the best attention-mask score: their slots locate the block
-    # within 14.8 px instead of 25.2 px (README, Object encoder).
+    # The latest encoder weights, not the best attention-mask score: a ridge readout from their slots
+    # finds the block within 17.0 px instead of 24.4 px on the same training run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
     predictor_epochs: int = 30

@@ -46,7 +46,8 @@ def _report(args: argparse.Namespace) -> int:
     _threads(args)
     from wag_plan.encoders.loading import load_encoder
     from wag_plan.encoders.report import report
-    res = report(load_encoder(args.checkpoint), args.data, n_frames=args.frames, png=args.png)
+    res = report(load_encoder(args.checkpoint), args.data, n_frames=args.frames, png=args.png,
+                 readout_frames=args.readout_frames)
     for k, v in res.items():
         print(f"  {k:28s} {v:.4f}" if isinstance(v, float) else f"  {k:28s} {v}")
     if args.json:
@@ -92,6 +93,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", help="dataset folder (val split); default: random poses")
     p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--readout-frames", type=int, default=0,
+                   help="also fit a ridge pose readout from the slots on this many train frames (0: off)")
     p.add_argument("--png")
     p.add_argument("--json")
     p.add_argument("--threads", type=int)

@@ -7,11 +7,14 @@ from typing import Any
 
 import cv2
 import numpy as np
+import torch
 
 from wag_plan.encoders.frames import FrameSplit, random_states
 from wag_plan.encoders.protocol import ObjectEncoder
 from wag_plan.encoders.slot_attention import SlotAutoencoder
 from wag_plan.encoders.training import evaluate, predict_masks
+from wag_plan.model.normalization import slot_statistics
+from wag_plan.model.pose_readout import PoseReadout, pose_errors
 
 # Distinct colours for the per-slot argmax map (RGB).
 _SLOT_COLOURS = np.array([(230, 230, 230), (60, 180, 75), (245, 130, 48), (0, 90, 255),
@@ -31,13 +34,45 @@ def held_out_frames(data_dir: str | Path | None, n: int, seed: int = 0,
     return np.stack([r.frame(s) for s in st]), st, np.stack([r.mask(s) for s in st])
 
 
+def _encode(encoder: ObjectEncoder, pixels: np.ndarray, batch_size: int = 500) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, n_slots, dim) float32 slots."""
+    with torch.no_grad():
+        return np.concatenate([encoder.encode(pixels[i:i + batch_size]).cpu().numpy()
+                               for i in range(0, len(pixels), batch_size)])
+
+
+def slot_pose_precision(encoder: ObjectEncoder, data_dir: str | Path, val_pixels: np.ndarray,
+                        val_states: np.ndarray, n_train: int, ridge: float = 1.0) -> dict[str, float]:
+    """How precisely the slots alone locate the objects: a ridge readout (:class:`PoseReadout`) fitted on
+    ``n_train`` evenly spaced train frames' slots (normalised as the predictor sees them), scored on
+    the val frames. Returns median agent / block px, block angle rad and the share within the success
+    criterion, prefixed ``readout_``. val_pixels: (N, H, W, 3) uint8; val_states: (N, 7)."""
+    train = FrameSplit(data_dir, "train")
+    rows = np.unique(np.linspace(0, len(train) - 1, num=min(n_train, len(train))).round().astype(np.int64))
+    train_pixels, train_states, _ = train.batch(rows, with_masks=False)
+    train_slots = _encode(encoder, train_pixels)
+    mean, std = slot_statistics(train_slots)
+    no_proprio = np.zeros((len(rows), 4))  # slots only: the proprio token would give the agent away
+    readout = PoseReadout.fit((train_slots - mean) / std, no_proprio, train_states, ridge=ridge)
+    val_slots = (_encode(encoder, val_pixels) - mean) / std
+    errors = pose_errors(readout.predict(val_slots, np.zeros((len(val_slots), 4))), val_states)
+    return {f"readout_{k}": v for k, v in errors.items()} | {"readout_train_frames": len(rows),
+                                                             "readout_ridge": ridge}
+
+
 def report(encoder: ObjectEncoder, data_dir: str | Path | None, n_frames: int = 1000,
-           png: str | Path | None = None, n_show: int = 8) -> dict[str, Any]:
+           png: str | Path | None = None, n_show: int = 8, readout_frames: int = 0) -> dict[str, Any]:
+    """Decomposition metrics of ``n_frames`` val frames; with ``readout_frames`` > 0 (and a dataset) also
+    :func:`slot_pose_precision` fitted on that many train frames."""
     if not isinstance(encoder, SlotAutoencoder):
         return {"encoder_kind": encoder.kind, "note": "state encoder: tokens come from the simulator state; "
                 "no masks to score", "encoder_hash": encoder.encoder_hash()}
-    pixels, _, masks = held_out_frames(data_dir, n_frames, size=encoder.config.image_size)
+    pixels, states, masks = held_out_frames(data_dir, n_frames, size=encoder.config.image_size)
     res = evaluate(encoder, pixels, masks)
+    if readout_frames > 0:
+        if data_dir is None:
+            raise ValueError("--readout-frames needs --data (the readout is fitted on the train split)")
+        res.update(slot_pose_precision(encoder, data_dir, pixels, states, readout_frames))
     res["encoder_hash"] = encoder.encoder_hash()
     res["objective"] = encoder.config.objective
     if png is not None:
