@@ -20,6 +20,12 @@ from wag_plan.atomic_io import save_npy_atomic, write_json_atomic
 STATE_DIM = 7
 
 
+def evenly_spaced_rows(n: int, k: int) -> np.ndarray:
+    """At most ``k`` sorted, distinct row indices spread evenly over ``0 .. n - 1`` (all episodes of a
+    split, and the same set every time)."""
+    return np.unique(np.linspace(0, n - 1, num=min(n, k)).round().astype(np.int64))
+
+
 class FrameSplit:
     """One split of a dataset: mmapped pixels (N, H, W, 3) uint8 and states (N, 7) float32."""
 

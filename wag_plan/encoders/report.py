@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from wag_plan.encoders.frames import FrameSplit, random_states
+from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows, random_states
 from wag_plan.encoders.protocol import ObjectEncoder
 from wag_plan.encoders.slot_attention import SlotAutoencoder
 from wag_plan.encoders.training import evaluate, predict_masks
@@ -26,7 +26,7 @@ def held_out_frames(data_dir: str | Path | None, n: int, seed: int = 0,
     """pixels, states, masks of ``n`` val frames (evenly spaced), or of random poses without a dataset."""
     if data_dir is not None:
         val = FrameSplit(data_dir, "val")
-        rows = np.unique(np.linspace(0, len(val) - 1, num=min(n, len(val))).round().astype(np.int64))
+        rows = evenly_spaced_rows(len(val), n)
         return val.batch(rows)  # type: ignore[return-value]
     from envs.render import PushTRenderer
     r = PushTRenderer(size)
@@ -48,7 +48,7 @@ def slot_pose_precision(encoder: ObjectEncoder, data_dir: str | Path, val_pixels
     the val frames. Returns median agent / block px, block angle rad and the share within the success
     criterion, prefixed ``readout_``. val_pixels: (N, H, W, 3) uint8; val_states: (N, 7)."""
     train = FrameSplit(data_dir, "train")
-    rows = np.unique(np.linspace(0, len(train) - 1, num=min(n_train, len(train))).round().astype(np.int64))
+    rows = evenly_spaced_rows(len(train), n_train)
     train_pixels, train_states, _ = train.batch(rows, with_masks=False)
     train_slots = _encode(encoder, train_pixels)
     mean, std = slot_statistics(train_slots)

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
 from wag_plan.device import resolve_device
-from wag_plan.encoders.frames import FrameSplit
+from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows
 from wag_plan.encoders.losses import LossConfig, supervised_loss, unsupervised_loss
 from wag_plan.encoders.metrics import decomposition_metrics, validation_score
 from wag_plan.encoders.slot_attention import SlotAutoencoder, SlotEncoderConfig, pixels_to_tensor
@@ -90,11 +90,6 @@ def evaluate(model: SlotAutoencoder, pixels: np.ndarray, masks: np.ndarray) -> d
     return res
 
 
-def _val_rows(n: int, k: int) -> np.ndarray:
-    # Evenly spaced rows: spread over all val episodes, the same set every time.
-    return np.unique(np.linspace(0, n - 1, num=min(n, k)).round().astype(np.int64))
-
-
 def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "supervised",
                        steps: int | None = None, minutes: float | None = None,
                        cfg: TrainConfig = TrainConfig(), model_cfg: SlotEncoderConfig | None = None,
@@ -137,7 +132,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     elif resume:
         print(f"no training state at {state_path}: starting from scratch")
 
-    vrows = _val_rows(len(val), cfg.val_frames)
+    vrows = evenly_spaced_rows(len(val), cfg.val_frames)
     vpix, _, vmasks = val.batch(vrows)
     supervised = objective == "supervised"
     t_start, cpu_start = time.monotonic(), time.process_time()
