@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -31,7 +32,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_fake_dataset(tmp_path_factory.mktemp("fake") / "data")
 
 
-def _options(data_dir: Path, out: Path, epochs: int, resume: bool = False, **train: float) -> TrainOptions:
+def _options(data_dir: Path, out: Path, epochs: int, resume: bool = False, **train: float | str) -> TrainOptions:
     return TrainOptions(data_dir=data_dir, out_dir=out, model=TINY,
                         train=TrainConfig(epochs=epochs, batch_size=32, **train), device="cpu", resume=resume,
                         progress=False)
@@ -110,3 +111,49 @@ def test_max_minutes_cuts_the_epoch_and_still_checkpoints(data_dir: Path, tmp_pa
     assert summary.stopped_early and len(summary.history) == 1
     assert summary.history[0]["partial"] and summary.history[0]["batches"] == 1
     assert (tmp_path / "budget" / "best.pt").is_file() and (tmp_path / "budget" / "last.pt").is_file()
+
+
+def test_cosine_schedule_factor_falls_from_one_to_lr_final() -> None:
+    cfg = TrainConfig(epochs=4, lr_schedule="cosine", lr_final=0.1)
+    factors = [cfg.lr_factor(epoch, step, 10) for epoch in range(1, 5) for step in range(10)]
+    assert factors[0] == pytest.approx(1.0)
+    assert all(a > b for a, b in zip(factors, factors[1:]))
+    assert cfg.lr_factor(4, 10, 10) == pytest.approx(0.1)  # the end of the last epoch
+    assert cfg.lr_factor(3, 0, 10) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))
+    assert TrainConfig().lr_factor(3, 5, 10) == 1.0  # the paper's constant rates
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="linear")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="lr_final"):
+        TrainConfig(lr_final=1.5)
+
+
+def test_cosine_run_ends_at_the_final_rate_and_resumes_exactly(data_dir: Path, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    schedule = {"lr_schedule": "cosine", "lr_final": 0.2}
+    straight = train(_options(data_dir, tmp_path / "straight", epochs=3, **schedule))
+    last = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)["training"]["optimizer"]
+    rates = {group["name"]: group["lr"] for group in last["param_groups"]}
+    cfg = TrainConfig()
+    # The last step's rate: just above lr_final x base (the schedule reaches it after the last step).
+    assert 0.2 * cfg.lr_predictor < rates["predictor"] < 0.25 * cfg.lr_predictor
+    assert 0.2 * cfg.lr_proprio < rates["proprio_encoder"] < 0.25 * cfg.lr_proprio
+    train(_options(data_dir, tmp_path / "split", epochs=3, **schedule))
+    # A cosine run's epoch count sets its rates, so resuming with another is refused ...
+    with pytest.raises(ValueError, match="different config"):
+        train(_options(data_dir, tmp_path / "split", epochs=4, resume=True, **schedule))
+    # ... and a run killed after 2 epochs resumes onto exactly the straight run's curve.
+    import wag_plan.training.loop as loop
+    real_evaluate, calls = loop.evaluate, []
+
+    def evaluate_then_die(*args: object, **kwargs: object) -> list[float]:
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # during epoch 3's validation, after epoch 2's checkpoint
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "evaluate", evaluate_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(_options(data_dir, tmp_path / "killed", epochs=3, **schedule))
+    monkeypatch.setattr(loop, "evaluate", real_evaluate)
+    resumed = train(_options(data_dir, tmp_path / "killed", epochs=3, resume=True, **schedule))
+    assert [row["val_loss"] for row in resumed.history] == [row["val_loss"] for row in straight.history]

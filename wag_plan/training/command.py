@@ -14,7 +14,7 @@ from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
                                    CJepaConfig, WagConfig)
-from wag_plan.training.config import TrainConfig
+from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
 # flag destination -> config field, per predictor
@@ -27,7 +27,7 @@ _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "mas
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
-                "seed")
+                "seed", "lr_schedule", "lr_final")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,6 +57,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
     t.add_argument("--grad-clip", type=float, default=defaults.grad_clip)
     t.add_argument("--seed", type=int, default=defaults.seed)
+    t.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
+                   help="constant (the paper) or cosine: every rate falls along a half cosine to --lr-final "
+                        "x its base at the end of --epochs")
+    t.add_argument("--lr-final", type=float, default=defaults.lr_final,
+                   help="cosine only: the last step's rate as a fraction of the base rate")
 
     m = p.add_argument_group("model (WagConfig / CJepaConfig; left out = the config default)")
     m.add_argument("--history-len", type=int, help="T_h")

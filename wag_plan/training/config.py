@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
+
+LrSchedule = Literal["constant", "cosine"]
+LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 # Fields that may change between a run and its --resume (they do not change what was computed so far).
+# With a cosine schedule the epoch count sets every step's learning rate, so it may not change then.
 RESUMABLE_FIELDS: tuple[str, ...] = ("epochs",)
 
 
@@ -14,8 +19,12 @@ RESUMABLE_FIELDS: tuple[str, ...] = ("epochs",)
 class TrainConfig:
     """Optimisation settings. Learning rates per parameter group, as in the paper:
     predictor 5e-4, proprio encoder 1e-4, action encoder 5e-4. The paper names no
-    schedule, so the rates stay constant; gradients are clipped to norm
-    ``grad_clip`` (0 = off) against the rare spike of a recurrent model."""
+    schedule, so by default the rates stay constant; ``lr_schedule="cosine"``
+    lowers every rate along a half cosine, step by step, from its base value at
+    the first step to ``lr_final`` times it at the end of epoch ``epochs`` (so a
+    run ends at a small rate and its last epochs settle instead of wandering).
+    Gradients are clipped to norm ``grad_clip`` (0 = off) against the rare spike
+    of a recurrent model."""
 
     epochs: int = 30
     batch_size: int = 256
@@ -25,6 +34,8 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     seed: int = 0
+    lr_schedule: LrSchedule = "constant"
+    lr_final: float = 0.1  # cosine only: the last step's rate, as a fraction of the base rate
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -34,10 +45,22 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("weight_decay and grad_clip must be >= 0")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if not 0.0 <= self.lr_final <= 1.0:
+            raise ValueError(f"lr_final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
+
+    def lr_factor(self, epoch: int, step: int, steps_per_epoch: int) -> float:
+        """The multiplier of every base rate at ``step`` (0-based) of ``epoch`` (1-based)."""
+        if self.lr_schedule == "constant":
+            return 1.0
+        progress = min(1.0, ((epoch - 1) + step / max(steps_per_epoch, 1)) / self.epochs)
+        return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def identity(self) -> dict[str, Any]:
         """The fields a resumed run must share with the run it continues."""
-        return {k: v for k, v in self.to_dict().items() if k not in RESUMABLE_FIELDS}
+        resumable = RESUMABLE_FIELDS if self.lr_schedule == "constant" else ()
+        return {k: v for k, v in self.to_dict().items() if k not in resumable}

@@ -119,6 +119,13 @@ def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx
     return _sum_losses(ctx, sums)
 
 
+def set_learning_rates(optimizer: torch.optim.Optimizer, cfg: TrainConfig, factor: float) -> None:
+    """Every group's rate = its base rate in ``cfg`` (by group name) x ``factor``."""
+    base = {"predictor": cfg.lr_predictor, "proprio_encoder": cfg.lr_proprio, "action_encoder": cfg.lr_action}
+    for group in optimizer.param_groups:
+        group["lr"] = base[group["name"]] * factor
+
+
 def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.optim.Optimizer,
                  windows: SplitWindows, cfg: TrainConfig, epoch: int, ctx: Distributed, budget: _Budget,
                  progress: bool) -> tuple[list[float], int, bool]:
@@ -133,6 +140,8 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
     for step, ids in enumerate(bar):
         lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
         shard = ctx.shard(len(ids), seeded_generator(_TAG_STEP, cfg.seed, epoch, step))
+        # Set from (epoch, step) alone, so a resumed run follows the same schedule with no state.
+        set_learning_rates(optimizer, cfg, cfg.lr_factor(epoch, step, len(batches)))
         parts = wrapped(windows.batch(ids[lo:hi]).to(ctx.device), shard)
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
@@ -157,7 +166,9 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     training = checkpoint.get("training")
     if not isinstance(training, dict):
         raise ValueError(f"{path} holds no training state; resume needs a last.pt")
-    check_config_matches(path, training["train_config"], options.train.identity())
+    # Runs saved before the schedule existed trained at constant rates.
+    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **training["train_config"]}
+    check_config_matches(path, saved, options.train.identity())
     if checkpoint.get("encoder_hash") != encoder_hash:
         raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, "
                          f"this run reads {encoder_hash!r}")
