@@ -157,3 +157,23 @@ def test_cosine_run_ends_at_the_final_rate_and_resumes_exactly(data_dir: Path, t
     monkeypatch.setattr(loop, "evaluate", real_evaluate)
     resumed = train(_options(data_dir, tmp_path / "killed", epochs=3, resume=True, **schedule))
     assert [row["val_loss"] for row in resumed.history] == [row["val_loss"] for row in straight.history]
+
+
+def test_val_rollout_is_the_unmasked_planner_rollout(data_dir: Path) -> None:
+    cache = open_slot_cache(data_dir, FAKE_HASH, 4, 128)
+    stats = NormStats.from_dataset_meta(json.loads((data_dir / "meta.json").read_text()), 5)
+    val = SplitWindows(data_dir, "val", cache["val"], 6, 5, stats.with_slot_statistics(cache["train"]))
+    ctx = Distributed(0, 1, torch.device("cpu"))
+    torch.manual_seed(0)
+    unmasked = build_predictor(WagConfig(mlp_width=32, masking="none"))
+    total, mask, futu, rollout = evaluate(unmasked, val, 32, ctx, seed=0)
+    assert rollout == pytest.approx(futu, rel=1e-5)  # nothing masked: the training loss is the rollout's
+    torch.manual_seed(0)
+    masked = build_predictor(TINY)  # centrality masking hides one slot of the history
+    assert abs(evaluate(masked, val, 32, ctx, seed=0)[3] - evaluate(masked, val, 32, ctx, seed=0)[2]) > 1e-4
+
+
+def test_log_has_the_rollout_column(data_dir: Path, tmp_path: Path) -> None:
+    train(_options(data_dir, tmp_path / "run", epochs=1))
+    row = next(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert float(row["val_rollout"]) > 0

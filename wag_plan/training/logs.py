@@ -12,7 +12,7 @@ from typing import Any
 from wag_plan.atomic_io import write_json_atomic
 
 CSV_COLUMNS: tuple[str, ...] = ("epoch", "train_loss", "train_mask", "train_futu", "val_loss", "val_mask",
-                                "val_futu", "seconds", "batches", "partial", "best")
+                                "val_futu", "val_rollout", "seconds", "batches", "partial", "best")
 
 
 def _write_text_atomic(path: Path, text: str) -> None:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
@@ -26,7 +26,7 @@ from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_to
 from wag_plan.model.checkpoint import PREDICTOR_KIND, build_predictor, checkpoint_dict
 from wag_plan.model.config import PredictorConfig
 from wag_plan.model.normalization import NormStats
-from wag_plan.model.rollout import LatentPredictor
+from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
@@ -97,24 +97,39 @@ class _Budget:
 
 
 def _sum_losses(ctx: Distributed, sums: torch.Tensor) -> list[float]:
-    """sums: (4,) = loss * n, mask * n, futu * n, n summed locally -> global means."""
+    """sums: (k + 1,) = k losses * n, then n, summed locally -> the k global means."""
     ctx.all_reduce_sum(sums)
-    n = max(float(sums[3]), 1.0)
-    return [float(v) / n for v in sums[:3]]
+    n = max(float(sums[-1]), 1.0)
+    return [float(v) / n for v in sums[:-1]]
+
+
+def rollout_loss(model: LatentPredictor, window: WindowBatch) -> Tensor:
+    """L_futu of the plain rollout a planner calls: nothing masked, the recorded action blocks.
+
+    The training loss (``model(window)``) hides masked slots in the history even when
+    lambda_mask is 0, so it is not the loss of the rollout the planner uses; two of our
+    predictors ranked in opposite orders by the two (README, World model)."""
+    th = model.config.history_len
+    predicted = model.rollout(window.slots[:, :th], window.proprio[:, :th], window.actions[:, :th - 1],
+                              window.actions[:, th - 1:])
+    return future_loss(predicted.slots, predicted.proprio, window.slots[:, th:], window.proprio[:, th:],
+                       model.config.proprio_loss_weight)
 
 
 @torch.no_grad()
 def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx: Distributed,
              seed: int) -> list[float]:
-    """Mean (total, mask, futu) loss over the split, masks drawn the same way every epoch."""
+    """Mean (total, mask, futu, rollout) loss over the split, masks drawn the same way every epoch;
+    rollout = ``rollout_loss``."""
     model.eval()
-    sums = torch.zeros(4, dtype=torch.float64, device=ctx.device)
+    sums = torch.zeros(5, dtype=torch.float64, device=ctx.device)
     for index, ids in enumerate(validation_batches(len(windows), batch_size, ctx.world_size)):
         lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
         shard = ctx.shard(len(ids), seeded_generator(_TAG_VALIDATION, seed, index))
-        parts = model(windows.batch(ids[lo:hi]).to(ctx.device), shard)
+        window = windows.batch(ids[lo:hi]).to(ctx.device)
+        parts = model(window, shard)
         n = hi - lo
-        sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n,
+        sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n, rollout_loss(model, window) * n,
                              torch.tensor(float(n), device=ctx.device)]).to(sums)
     return _sum_losses(ctx, sums)
 
@@ -245,7 +260,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
             best_val, best_epoch = val_losses[0], epoch
         row = {"epoch": epoch, "train_loss": train_losses[0], "train_mask": train_losses[1],
                "train_futu": train_losses[2], "val_loss": val_losses[0], "val_mask": val_losses[1],
-               "val_futu": val_losses[2], "seconds": round(time.monotonic() - epoch_start, 3),
+               "val_futu": val_losses[2], "val_rollout": val_losses[3], "seconds": round(time.monotonic() - epoch_start, 3),
                "batches": n_batches, "partial": cut, "best": improved}
         history.append(row)
         if ctx.is_main:
@@ -259,7 +274,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
             write_logs(out_dir, history, {**header, "best_epoch": best_epoch, "best_val_loss": best_val})
             if options.progress:
                 tqdm.write(f"epoch {epoch}/{cfg.epochs}: train {train_losses[0]:.5f} val {val_losses[0]:.5f} "
-                           f"(mask {val_losses[1]:.5f}, futu {val_losses[2]:.5f}){' best' if improved else ''} "
+                           f"(mask {val_losses[1]:.5f}, futu {val_losses[2]:.5f}, rollout {val_losses[3]:.5f})"
+                           f"{' best' if improved else ''} "
                            f"{row['seconds']:.1f}s")
         ctx.barrier()
         if cut or budget.exhausted():
