@@ -70,15 +70,20 @@ class TrainSummary:
     main_process: bool
 
 
+def base_learning_rates(cfg: TrainConfig) -> dict[str, float]:
+    """The paper's three learning rates, by parameter group name."""
+    return {"predictor": cfg.lr_predictor, "proprio_encoder": cfg.lr_proprio, "action_encoder": cfg.lr_action}
+
+
 def optimizer_param_groups(model: LatentPredictor, cfg: TrainConfig) -> list[dict[str, Any]]:
-    """The paper's three learning rates: proprio encoder, action encoder, everything else."""
+    """Three groups: proprio encoder, action encoder, everything else."""
     proprio = list(model.tokenizer.proprio_encoder.parameters())
     action = list(model.tokenizer.action_encoder.parameters())
     encoder_ids = {id(p) for p in proprio + action}
     rest = [p for p in model.parameters() if id(p) not in encoder_ids]
-    return [{"params": rest, "lr": cfg.lr_predictor, "name": "predictor"},
-            {"params": proprio, "lr": cfg.lr_proprio, "name": "proprio_encoder"},
-            {"params": action, "lr": cfg.lr_action, "name": "action_encoder"}]
+    rates = base_learning_rates(cfg)
+    return [{"params": params, "lr": rates[name], "name": name}
+            for name, params in (("predictor", rest), ("proprio_encoder", proprio), ("action_encoder", action))]
 
 
 class _Budget:
@@ -136,7 +141,7 @@ def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx
 
 def set_learning_rates(optimizer: torch.optim.Optimizer, cfg: TrainConfig, factor: float) -> None:
     """Every group's rate = its base rate in ``cfg`` (by group name) x ``factor``."""
-    base = {"predictor": cfg.lr_predictor, "proprio_encoder": cfg.lr_proprio, "action_encoder": cfg.lr_action}
+    base = base_learning_rates(cfg)
     for group in optimizer.param_groups:
         group["lr"] = base[group["name"]] * factor
 
