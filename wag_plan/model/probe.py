@@ -53,8 +53,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     window_ids = np.sort(rng.choice(len(split_windows), n, replace=False))
     batch = split_windows.batch(window_ids)
     th = cfg.history_len
-    history = (batch.slots[:, :th], batch.proprio[:, :th], batch.actions[:, :th - 1])
-    future_actions = batch.actions[:, th - 1:]
+    *history, future_actions = batch.rollout_inputs(th)
     permutation = torch.from_numpy(rng.permutation(n))
     recorded = model.rollout(*history, future_actions)
     shuffled = model.rollout(*history, future_actions[permutation])

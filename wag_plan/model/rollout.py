@@ -62,6 +62,13 @@ class WindowBatch:
     def to(self, device: torch.device | str) -> WindowBatch:
         return WindowBatch(self.slots.to(device), self.proprio.to(device), self.actions.to(device))
 
+    def rollout_inputs(self, history_len: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The window as ``LatentPredictor.rollout`` takes it: history slots (batch, T_h, n_slots, dim),
+        history proprio (batch, T_h, 4), the T_h - 1 blocks between history frames, and the T_p
+        blocks that lead from the last history frame on (batch, T_p, 10)."""
+        return (self.slots[:, :history_len], self.proprio[:, :history_len], self.actions[:, :history_len - 1],
+                self.actions[:, history_len - 1:])
+
 
 @dataclass(frozen=True)
 class LossParts:

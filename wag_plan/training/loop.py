@@ -115,8 +115,7 @@ def rollout_loss(model: LatentPredictor, window: WindowBatch) -> Tensor:
     lambda_mask is 0, so it is not the loss of the rollout the planner uses; two of our
     predictors ranked in opposite orders by the two (README, World model)."""
     th = model.config.history_len
-    predicted = model.rollout(window.slots[:, :th], window.proprio[:, :th], window.actions[:, :th - 1],
-                              window.actions[:, th - 1:])
+    predicted = model.rollout(*window.rollout_inputs(th))
     return future_loss(predicted.slots, predicted.proprio, window.slots[:, th:], window.proprio[:, th:],
                        model.config.proprio_loss_weight)
 
@@ -265,8 +264,9 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
             best_val, best_epoch = val_losses[0], epoch
         row = {"epoch": epoch, "train_loss": train_losses[0], "train_mask": train_losses[1],
                "train_futu": train_losses[2], "val_loss": val_losses[0], "val_mask": val_losses[1],
-               "val_futu": val_losses[2], "val_rollout": val_losses[3], "seconds": round(time.monotonic() - epoch_start, 3),
-               "batches": n_batches, "partial": cut, "best": improved}
+               "val_futu": val_losses[2], "val_rollout": val_losses[3],
+               "seconds": round(time.monotonic() - epoch_start, 3), "batches": n_batches, "partial": cut,
+               "best": improved}
         history.append(row)
         if ctx.is_main:
             out_dir.mkdir(parents=True, exist_ok=True)
