@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -34,6 +35,58 @@ def test_policy_shapes_and_bad_input() -> None:
         policy(torch.randn(3, 4, 64), proprio, slots, proprio)
     with pytest.raises(ValueError, match="must be >= 1"):
         ProposalConfig(horizon=0)
+
+
+def test_a_horizon_conditioned_policy_needs_its_blocks_to_goal_and_reads_them() -> None:
+    conditioned = dataclasses.replace(TINY, horizon_conditioned=True)
+    torch.manual_seed(0)
+    policy = ProposalPolicy(conditioned)
+    slots, proprio = torch.randn(3, 4, 128), torch.randn(3, 4)
+    with pytest.raises(ValueError, match="pass blocks_to_goal"):
+        policy(slots, proprio, slots, proprio)
+    with pytest.raises(ValueError, match=r"must lie in 1\.\.5"):
+        policy(slots, proprio, slots, proprio, torch.tensor([1, 2, 6]))
+    with pytest.raises(ValueError, match="not horizon conditioned"):
+        ProposalPolicy(TINY)(slots, proprio, slots, proprio, torch.tensor([1, 2, 3]))
+    one, five = (policy(slots, proprio, slots, proprio, torch.full((3,), k)) for k in (1, 5))
+    assert one.shape == five.shape == (3, 5, 10) and not torch.allclose(one, five)
+
+
+def test_the_conditioned_loss_reads_goal_frame_k_and_only_the_first_k_blocks() -> None:
+    from wag_plan.model.rollout import WindowBatch
+    from wag_plan.proposal.training import _loss
+
+    torch.manual_seed(0)
+    policy = ProposalPolicy(dataclasses.replace(TINY, horizon_conditioned=True))
+    batch = WindowBatch(torch.randn(4, 6, 4, 128), torch.randn(4, 6, 4), torch.randn(4, 5, 10))
+    k = torch.tensor([1, 2, 3, 5])
+    loss = _loss(policy, batch, k)
+    # Blocks at or past k and frames after the goal frame do not enter the loss...
+    later = batch.actions.clone()
+    later[0, 1:], later[1, 2:], later[2, 3:] = 9.0, 9.0, 9.0
+    frames = batch.slots.clone()
+    frames[0, 2:], frames[1, 3:], frames[2, 4:] = 9.0, 9.0, 9.0
+    torch.testing.assert_close(_loss(policy, WindowBatch(frames, batch.proprio, later), k), loss)
+    # ...the goal frame k does.
+    goal_moved = batch.slots.clone()
+    goal_moved[0, 1] += 1.0
+    assert not torch.allclose(_loss(policy, WindowBatch(goal_moved, batch.proprio, batch.actions), k), loss)
+    predicted = policy(batch.slots[:, 0], batch.proprio[:, 0], batch.slots[torch.arange(4), k],
+                       batch.proprio[torch.arange(4), k], k)
+    reached = torch.arange(5)[None, :] < k[:, None]
+    torch.testing.assert_close(loss, (predicted - batch.actions).square()[reached].mean())
+
+
+def test_the_planner_tells_the_policy_the_blocks_left_until_the_goal_is_due() -> None:
+    from wag_plan.evaluation.config import ProposalQueryConfig, ProtocolConfig
+    from wag_plan.evaluation.latent_model import PolicyProposal
+
+    policy = ProposalPolicy(dataclasses.replace(TINY, horizon_conditioned=True))
+    query = PolicyProposal(policy, ProtocolConfig(), ProposalQueryConfig(late_blocks=2))
+    steps_done = np.array([0, 5, 10, 20, 22, 24, 25, 30, 45])
+    np.testing.assert_array_equal(query.blocks_to_goal(steps_done), [5, 4, 3, 1, 1, 1, 2, 2, 2])
+    with pytest.raises(ValueError, match="late_blocks must lie in 1..5"):
+        PolicyProposal(policy, ProtocolConfig(), ProposalQueryConfig(late_blocks=6))
 
 
 def test_training_learns_resumes_exactly_and_refuses_a_second_run(data_dir: Path, tmp_path: Path) -> None:
@@ -100,6 +153,32 @@ def test_policy_and_cem_policy_planners_run_and_are_deterministic(checkpoint: Pa
     assert c["planner_budget"] == "8/2/2" and c["planner_config"]["init_std"] == 0.5
 
 
+def test_a_horizon_conditioned_policy_trains_and_runs_in_a_closed_loop(data_dir: Path, checkpoint: Path,
+                                                                      tmp_path: Path) -> None:
+    conditioned = dataclasses.replace(TINY, horizon_conditioned=True)
+    cfg = ProposalTrainConfig(epochs=2, batch_size=32, lr=3e-3)
+    first = train_proposal(data_dir, tmp_path / "hc", cfg, conditioned, progress=False)
+    again = train_proposal(data_dir, tmp_path / "hc2", cfg, conditioned, progress=False)
+    assert [r["val_loss"] for r in first["history"]] == [r["val_loss"] for r in again["history"]]
+    assert first["history"][-1]["train_loss"] < first["history"][0]["train_loss"]
+    assert load_proposal(tmp_path / "hc" / "best.pt").policy.config.horizon_conditioned
+    # In the evaluator: replanned every block, deterministic, the query rule in the results.
+    from wag_plan.atomic_io import save_torch_atomic
+    from wag_plan.model import load_predictor
+
+    root = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, root)
+    wag = load_predictor(root / "wag.pt")
+    torch.manual_seed(0)
+    save_torch_atomic(root / "proposal.pt", proposal_checkpoint(ProposalPolicy(conditioned), wag.stats,
+                                                                wag.encoder_hash, epoch=0, val_loss=1.0))
+    for run in "ab":
+        assert main(["evaluate", "--checkpoint", str(root), "--planner", "policy", "--execute-blocks", "1",
+                     "--late-blocks", "3", "--out", str(tmp_path / run), *FAST]) == 0
+    a, b = (json.loads((tmp_path / run / "results.json").read_text()) for run in "ab")
+    assert a["records"] == b["records"] and a["proposal_query"] == {"late_blocks": 3}
+
+
 def test_proposal_planners_refuse_a_missing_or_foreign_policy(checkpoint: Path, tmp_path: Path,
                                                                 capsys: pytest.CaptureFixture) -> None:
     bare = tmp_path / "bare"
@@ -154,8 +233,8 @@ def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
 
     seen = []
 
-    def proposal(current, goal):
-        seen.append((current, goal))
+    def proposal(current, goal, steps_done):
+        seen.append((current, goal, steps_done))
         return torch.zeros(current.slots.shape[0], 5, 10)
 
     protocol = ProtocolConfig()
@@ -171,7 +250,8 @@ def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
                           goal_state=goal_state)
     actions = agent.plan(request, 0)
     assert actions.shape == (2, 25, 2)
-    (current, goal), = seen
+    (current, goal, steps_done), = seen
+    np.testing.assert_array_equal(steps_done, [0, 0])
     history = model.encode(request.history_pixels, request.history_proprio, request.history_state)
     torch.testing.assert_close(current.slots, history.slots[:, -1])
     expected_goal = model.encode(request.goal_pixels[:, None], request.goal_proprio[:, None],

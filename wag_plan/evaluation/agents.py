@@ -23,8 +23,9 @@ GPU_ROLLOUT_CHUNK = 16_384
 PlannerFactory = Callable[[int], Any]
 """seed -> a fresh ``planners`` optimiser."""
 
-Proposal = Callable[[LatentState, LatentState], Tensor]
-"""(last observed latents (n, ...), goal latents (n, ...)) -> z-scored action blocks (n, H, 2 f)."""
+Proposal = Callable[[LatentState, LatentState, np.ndarray], Tensor]
+"""(last observed latents (n, ...), goal latents (n, ...), env steps executed so far (n,) int64)
+-> z-scored action blocks (n, H, 2 f)."""
 
 
 def plan_seed(seed: int, plan_index: int) -> int:
@@ -186,7 +187,8 @@ class LatentPlanningAgent:
             if self.proposal is None:
                 init = torch.zeros(request.n, proto.horizon, proto.action_dim, device=self.model.device)
             else:
-                init = self.proposal(history.take_time(-1), goal).to(self.model.device, torch.float32)
+                steps_done = proto.budget_steps - np.asarray(request.steps_left, dtype=np.int64)
+                init = self.proposal(history.take_time(-1), goal, steps_done).to(self.model.device, torch.float32)
             if self.planner_factory is None:
                 chosen = init
             else:

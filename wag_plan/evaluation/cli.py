@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
-                                        LatentCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig,
-                                        budget_from_flags)
+                                        LatentCostConfig, PlannerConfig, ProposalQueryConfig, ProtocolConfig,
+                                        RuntimeConfig, budget_from_flags)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
@@ -57,6 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight,
                    help="with cem-policy(-grad): add this weight x the mean squared distance (z-scored) of a "
                         "candidate from the proposal policy's actions to its cost (a trust region; 0 = none)")
+    p.add_argument("--late-blocks", type=int, default=ProposalQueryConfig().late_blocks,
+                   help="with a horizon-conditioned proposal policy: the blocks it is told it has once the "
+                        "goal's nominal time (25 steps) has passed")
     p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
                    help="score a candidate at its last predicted step (the published protocol) or at its best "
                         "one (min; success counts at any step); for the oracle too")
@@ -101,6 +104,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight),
+        proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)
     evaluate(opts)

@@ -144,6 +144,20 @@ def budget_from_flags(model: str, planner: str, samples: int | None, elites: int
     return dataclasses.replace(base, **changes)
 
 
+@dataclass(frozen=True)
+class ProposalQueryConfig:
+    """How a horizon-conditioned proposal policy is asked (``wag-plan train-proposal
+    --horizon-conditioned``): it is told the blocks left until the goal is due (the goal offset minus
+    the steps executed); once that time has passed, ``late_blocks`` (1 = "get there in one block").
+    A fixed-horizon policy ignores this."""
+
+    late_blocks: int = 1
+
+    def __post_init__(self) -> None:
+        if self.late_blocks < 1:
+            raise ValueError(f"late_blocks must be >= 1, got {self.late_blocks}")
+
+
 # Which predicted steps a candidate's cost is read from: "last" = the last predicted step (the
 # published protocol); "min" = the best step of the plan (success counts at ANY step, and a
 # replanning agent scored at a fixed horizon keeps postponing its arrival).
@@ -218,5 +232,5 @@ def config_dict(*configs: Any) -> dict[str, Any]:
 
 
 __all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "GRADIENT_PLANNERS",
-           "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "OracleCostConfig",
+           "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "ProposalQueryConfig", "OracleCostConfig",
            "RuntimeConfig", "ROLLOUT_PRECISIONS", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]

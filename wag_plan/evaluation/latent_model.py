@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wag_plan.evaluation.config import ProposalQueryConfig, ProtocolConfig
 from wag_plan.evaluation.costs import as_tensor
 from wag_plan.evaluation.protocol import LatentState
 
@@ -159,21 +160,39 @@ class PolicyProposal:
     Its slot and proprio statistics must be the predictor's, or it would read the
     planner's latents in another scale; both are computed the same way from the
     same slot cache, so a mismatch means files from two runs.
+
+    A horizon-conditioned policy is told the blocks left to the goal: the protocol's
+    goal offset minus the steps already executed, in blocks (at least 1, at most the
+    horizon); once that time has passed, ``query.late_blocks``. The planner knows the
+    offset as it knows its horizon: it is the protocol, not the simulator.
     """
 
-    def __init__(self, policy: Any, horizon: int, action_dim: int) -> None:
+    def __init__(self, policy: Any, protocol: ProtocolConfig,
+                 query: ProposalQueryConfig = ProposalQueryConfig()) -> None:
         c = policy.config
-        if (c.horizon, c.action_dim) != (horizon, action_dim):
+        if (c.horizon, c.action_dim) != (protocol.horizon, protocol.action_dim):
             raise ValueError(f"the proposal policy proposes {c.horizon} blocks of {c.action_dim}, the planner "
-                             f"needs {horizon} of {action_dim}")
-        self.policy = policy
+                             f"needs {protocol.horizon} of {protocol.action_dim}")
+        if not 1 <= query.late_blocks <= c.horizon:
+            raise ValueError(f"late_blocks must lie in 1..{c.horizon}, got {query.late_blocks}")
+        self.policy, self.protocol, self.query = policy, protocol, query
 
-    def __call__(self, current: LatentState, goal: LatentState) -> Tensor:
-        return self.policy(current.slots, current.proprio, goal.slots, goal.proprio)
+    def blocks_to_goal(self, steps_done: np.ndarray) -> np.ndarray:
+        """(n,) env steps executed -> (n,) int64 blocks in which the goal is due (see class doc)."""
+        p = self.protocol
+        left = p.goal_offset - np.asarray(steps_done, dtype=np.int64)
+        blocks = np.clip(-(-left // p.frameskip), 1, p.horizon)
+        return np.where(left > 0, blocks, self.query.late_blocks).astype(np.int64)
+
+    def __call__(self, current: LatentState, goal: LatentState, steps_done: np.ndarray) -> Tensor:
+        blocks = None
+        if self.policy.config.horizon_conditioned:
+            blocks = torch.as_tensor(self.blocks_to_goal(steps_done), device=current.slots.device)
+        return self.policy(current.slots, current.proprio, goal.slots, goal.proprio, blocks)
 
 
-def load_proposal_for(checkpoint_dir: str | os.PathLike, model: EncoderPredictorModel, horizon: int,
-                      device: torch.device) -> PolicyProposal:
+def load_proposal_for(checkpoint_dir: str | os.PathLike, model: EncoderPredictorModel, protocol: ProtocolConfig,
+                      device: torch.device, query: ProposalQueryConfig = ProposalQueryConfig()) -> PolicyProposal:
     """``CHECKPOINT/proposal.pt``, checked against the encoder and the predictor's statistics."""
     from wag_plan.proposal import load_proposal
 
@@ -192,4 +211,4 @@ def load_proposal_for(checkpoint_dir: str | os.PathLike, model: EncoderPredictor
             np.allclose(ours.proprio_mean, theirs.proprio_mean) and np.allclose(ours.proprio_std, theirs.proprio_std)):
         raise ValueError(f"mismatched checkpoint: {PROPOSAL_FILE} normalises latents differently from the "
                          "predictor (trained on another dataset or slot cache)")
-    return PolicyProposal(loaded.policy, horizon, model.action_dim)
+    return PolicyProposal(loaded.policy, protocol, query)

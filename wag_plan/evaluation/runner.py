@@ -14,8 +14,9 @@ import torch
 from wag_plan.device import resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
-                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,
-                                        RuntimeConfig, default_budget)
+                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, LatentCostConfig, OracleCostConfig,
+                                        PlannerConfig, ProposalQueryConfig, ProtocolConfig, RuntimeConfig,
+                                        default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
 from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
@@ -49,6 +50,7 @@ class EvaluateOptions:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     planner_config: PlannerConfig | None = None
     cost: LatentCostConfig = field(default_factory=LatentCostConfig)
+    proposal_query: ProposalQueryConfig = field(default_factory=ProposalQueryConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     # The world model's rollouts in float32 (default) or bfloat16 (~1.5x faster on CPUs with AMX;
     # the predictions differ slightly, so it is part of what a result is, unlike RuntimeConfig).
@@ -164,8 +166,10 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
-        proposal = load_proposal_for(root, model, protocol.horizon, device)
+        proposal = load_proposal_for(root, model, protocol, device, opts.proposal_query)
         digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
+        if proposal.policy.config.horizon_conditioned:
+            header.update(proposal_query=dataclasses.asdict(opts.proposal_query))
     agent = LatentPlanningAgent(model, factory if with_planner else None, LatentCost(opts.cost),
                                 protocol, opts.runtime, name=model_name, proposal=proposal)
     return agent, header, digests

@@ -9,7 +9,12 @@ wherever the model happens to be wrong (see ``wag-plan check-exploitation``),
 as TD-MPC2 seeds its planner with policy samples.
 
 It reads only what the planner is given: the last observed frame's latents and
-the goal's (slots normalised with the predictor's statistics, z-scored proprio).
+the goal's (slots normalised with the predictor's statistics, z-scored proprio),
+and, when ``horizon_conditioned``, in how many blocks (1 .. horizon) the goal is
+to be reached. Why that input: a policy trained only on goals exactly
+``horizon`` blocks ahead proposes a full-length push whenever it is asked, so
+replanning it every block keeps postponing the arrival; told the blocks left,
+it can be run in a closed loop.
 """
 
 from __future__ import annotations
@@ -44,10 +49,11 @@ class ProposalConfig:
     frameskip: int = 5
     width: int = 512
     hidden_layers: int = 2
+    horizon_conditioned: bool = False
 
     def __post_init__(self) -> None:
         for name, value in dataclasses.asdict(self).items():
-            if value < 1:
+            if name != "horizon_conditioned" and value < 1:
                 raise ValueError(f"ProposalConfig.{name} must be >= 1, got {value}")
 
     @property
@@ -64,12 +70,14 @@ class ProposalConfig:
 
 
 class ProposalPolicy(nn.Module):
-    """MLP over [s, g - s, p, g_p - p] (flattened) -> (batch, horizon, action_dim) z-scored blocks."""
+    """MLP over [s, g - s, p, g_p - p] (flattened; plus one-hot(blocks to the goal) when horizon
+    conditioned) -> (batch, horizon, action_dim) z-scored blocks. A conditioned policy asked to
+    arrive in k blocks is trained on its first k blocks only; the rest are a continuation."""
 
     def __init__(self, config: ProposalConfig = ProposalConfig()) -> None:
         super().__init__()
         self.config = c = config
-        n_in = 2 * (c.n_slots * c.slot_dim + c.proprio_dim)
+        n_in = 2 * (c.n_slots * c.slot_dim + c.proprio_dim) + (c.horizon if c.horizon_conditioned else 0)
         layers: list[nn.Module] = [nn.LayerNorm(n_in)]
         for _ in range(c.hidden_layers):
             layers += [nn.Linear(n_in, c.width), nn.GELU()]
@@ -77,17 +85,30 @@ class ProposalPolicy(nn.Module):
         layers.append(nn.Linear(n_in, c.horizon * c.action_dim))
         self.mlp = nn.Sequential(*layers)
 
-    def forward(self, slots: Tensor, proprio: Tensor, goal_slots: Tensor, goal_proprio: Tensor) -> Tensor:
+    def forward(self, slots: Tensor, proprio: Tensor, goal_slots: Tensor, goal_proprio: Tensor,
+                blocks_to_goal: Tensor | None = None) -> Tensor:
         """slots, goal_slots: (batch, n_slots, slot_dim) normalised; proprio, goal_proprio: (batch, 4)
-        z-scored -> actions (batch, horizon, action_dim), z-scored."""
+        z-scored; blocks_to_goal: (batch,) int64 in 1 .. horizon, given exactly when the policy is
+        horizon conditioned -> actions (batch, horizon, action_dim), z-scored."""
         c = self.config
         expected = (c.n_slots, c.slot_dim)
         if tuple(slots.shape[1:]) != expected or tuple(goal_slots.shape[1:]) != expected:
             raise ValueError(f"slots must be (batch, {c.n_slots}, {c.slot_dim}), got {tuple(slots.shape)} and "
                              f"{tuple(goal_slots.shape)}")
         flat, goal = slots.flatten(1), goal_slots.flatten(1)
-        features = torch.cat([flat, goal - flat, proprio, goal_proprio - proprio], dim=-1)
-        return self.mlp(features).reshape(-1, c.horizon, c.action_dim)
+        parts = [flat, goal - flat, proprio, goal_proprio - proprio]
+        if c.horizon_conditioned:
+            if blocks_to_goal is None:
+                raise ValueError("this proposal policy is horizon conditioned: pass blocks_to_goal (batch,)")
+            if blocks_to_goal.shape != (slots.shape[0],):
+                raise ValueError(f"blocks_to_goal must be ({slots.shape[0]},), got {tuple(blocks_to_goal.shape)}")
+            if int(blocks_to_goal.min()) < 1 or int(blocks_to_goal.max()) > c.horizon:
+                raise ValueError(f"blocks_to_goal must lie in 1..{c.horizon}, got {blocks_to_goal.tolist()}")
+            parts.append(nn.functional.one_hot(blocks_to_goal.long() - 1, c.horizon).to(flat.dtype))
+        elif blocks_to_goal is not None:
+            raise ValueError("blocks_to_goal given to a policy that is not horizon conditioned "
+                             "(train one with `wag-plan train-proposal --horizon-conditioned`)")
+        return self.mlp(torch.cat(parts, dim=-1)).reshape(-1, c.horizon, c.action_dim)
 
 
 @dataclass(frozen=True)

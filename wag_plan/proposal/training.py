@@ -40,10 +40,37 @@ class ProposalTrainConfig:
             raise ValueError(f"invalid proposal training config: {self}")
 
 
-def _loss(policy: ProposalPolicy, batch: WindowBatch) -> torch.Tensor:
-    """MSE of the blocks proposed from each window's first frame to its last (the goal)."""
-    predicted = policy(batch.slots[:, 0], batch.proprio[:, 0], batch.slots[:, -1], batch.proprio[:, -1])
-    return nn.functional.mse_loss(predicted, batch.actions)
+def _block_mse(predicted: torch.Tensor, target: torch.Tensor, blocks_to_goal: torch.Tensor | None) -> torch.Tensor:
+    """MSE over all blocks (batch, horizon, action_dim), or over each window's first k blocks."""
+    if blocks_to_goal is None:
+        return nn.functional.mse_loss(predicted, target)
+    steps = torch.arange(target.shape[1], device=target.device)
+    reached = (steps[None, :] < blocks_to_goal[:, None]).to(predicted.dtype)[..., None]  # (batch, horizon, 1)
+    return ((predicted - target).square() * reached).sum() / (reached.sum() * target.shape[-1])
+
+
+def _loss(policy: ProposalPolicy, batch: WindowBatch, blocks_to_goal: torch.Tensor | None = None) -> torch.Tensor:
+    """MSE of the blocks proposed from each window's first frame to its goal: its last frame, or
+    with ``blocks_to_goal`` (batch,) frame k of window i and only its first k blocks."""
+    if blocks_to_goal is None:
+        goal_slots, goal_proprio = batch.slots[:, -1], batch.proprio[:, -1]
+    else:
+        rows = torch.arange(len(blocks_to_goal), device=blocks_to_goal.device)
+        goal_slots, goal_proprio = batch.slots[rows, blocks_to_goal], batch.proprio[rows, blocks_to_goal]
+    predicted = policy(batch.slots[:, 0], batch.proprio[:, 0], goal_slots, goal_proprio, blocks_to_goal)
+    return _block_mse(predicted, batch.actions, blocks_to_goal)
+
+
+def _blocks_to_goal(policy: ProposalPolicy, ids: torch.Tensor | list[int], random: bool,
+                    device: torch.device) -> torch.Tensor | None:
+    """k per window for a horizon-conditioned policy: drawn (training, from torch's seeded stream) or
+    cycled over the window ids (validation); None for a fixed-horizon policy."""
+    c = policy.config
+    if not c.horizon_conditioned:
+        return None
+    if random:
+        return torch.randint(1, c.horizon + 1, (len(ids),)).to(device)
+    return (torch.as_tensor(ids, dtype=torch.int64) % c.horizon + 1).to(device)
 
 
 @torch.no_grad()
@@ -54,8 +81,9 @@ def _validate(policy: ProposalPolicy, windows: SplitWindows, batch_size: int,
     total, zero, count = 0.0, 0.0, 0
     for ids in validation_batches(len(windows), batch_size, 1):
         batch = windows.batch(ids).to(device)
-        total += float(_loss(policy, batch)) * len(ids)
-        zero += float((batch.actions ** 2).mean()) * len(ids)
+        blocks_to_goal = _blocks_to_goal(policy, ids, False, device)
+        total += float(_loss(policy, batch, blocks_to_goal)) * len(ids)
+        zero += float(_block_mse(torch.zeros_like(batch.actions), batch.actions, blocks_to_goal)) * len(ids)
         count += len(ids)
     return total / max(count, 1), zero / max(count, 1)
 
@@ -107,7 +135,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         total = 0.0
         for ids in tqdm(batches, desc=f"proposal epoch {epoch}/{cfg.epochs}", leave=False, disable=not progress,
                         mininterval=1.0):
-            loss = _loss(policy, train_w.batch(ids).to(dev))
+            loss = _loss(policy, train_w.batch(ids).to(dev), _blocks_to_goal(policy, ids, True, dev))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -140,7 +168,8 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
 def _run(args: argparse.Namespace) -> int:
     apply_threads(args.threads)
     cfg = ProposalTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    model_cfg = ProposalConfig(width=args.width, hidden_layers=args.hidden_layers)
+    model_cfg = ProposalConfig(width=args.width, hidden_layers=args.hidden_layers,
+                               horizon_conditioned=args.horizon_conditioned)
     result = train_proposal(args.data, args.out, cfg, model_cfg, args.slots_hash, args.device, args.resume,
                             args.max_minutes, not args.no_progress)
     print(f"summary: proposal policy best val {result['best_val_loss']:.4f} at epoch {result['best_epoch']} "
@@ -162,6 +191,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--width", type=int, default=m.width)
     p.add_argument("--hidden-layers", type=int, default=m.hidden_layers)
+    p.add_argument("--horizon-conditioned", action="store_true",
+                   help="train on goals 1..horizon blocks ahead, told which, so that the policy can be "
+                        "replanned every block (`evaluate --planner policy --execute-blocks 1`)")
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--max-minutes", type=float, default=None)
