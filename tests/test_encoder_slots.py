@@ -113,6 +113,20 @@ def test_stale_cache_refused(data, tmp_path):
         load_slot_cache(data, other.encoder_hash())
 
 
+def test_minutes_is_the_runs_total_so_a_resume_does_not_restart_the_budget(data, tmp_path):
+    out = tmp_path / "enc.pt"
+    cfg = TrainConfig(batch_size=8, val_every=3, val_frames=32, warmup_steps=2)
+    train_slot_encoder(data, out, steps=6, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False)
+    trained_min = torch.load(tmp_path / "enc.pt.state.pt", weights_only=True)["trained_s"] / 60
+    # The state already trained longer than this total budget: the resume adds no step.
+    info = train_slot_encoder(data, out, steps=100, minutes=0.5 * trained_min, cfg=cfg, model_cfg=SMALL,
+                              device="cpu", progress=False, resume=True)
+    assert info["total_steps"] == 6
+    info = train_slot_encoder(data, out, steps=9, minutes=100 * trained_min + 1, cfg=cfg, model_cfg=SMALL,
+                              device="cpu", progress=False, resume=True)
+    assert info["total_steps"] == 9
+
+
 def test_keep_last_writes_the_latest_weights_even_with_nothing_left_to_train(data, tmp_path):
     out = tmp_path / "enc.pt"
     cfg = TrainConfig(batch_size=8, val_every=3, val_frames=32, warmup_steps=2)

@@ -113,6 +113,21 @@ def test_max_minutes_cuts_the_epoch_and_still_checkpoints(data_dir: Path, tmp_pa
     assert (tmp_path / "budget" / "best.pt").is_file() and (tmp_path / "budget" / "last.pt").is_file()
 
 
+def test_max_minutes_is_the_runs_total_so_a_resume_does_not_restart_the_budget(data_dir: Path,
+                                                                              tmp_path: Path) -> None:
+    options = _options(data_dir, tmp_path / "total", epochs=4)
+    first = train(_options(data_dir, tmp_path / "total", epochs=2))
+    spent_min = sum(row["seconds"] for row in first.history) / 60
+    # Resumed with a total budget the first call already spent: no epoch more, nothing rewritten.
+    before = (tmp_path / "total" / "last.pt").read_bytes()
+    again = train(TrainOptions(**{**options.__dict__, "resume": True, "max_minutes": 0.5 * spent_min}))
+    assert len(again.history) == 2 and again.stopped_early
+    assert (tmp_path / "total" / "last.pt").read_bytes() == before
+    # With budget left, it goes on.
+    more = train(TrainOptions(**{**options.__dict__, "resume": True, "max_minutes": 100 * spent_min + 1}))
+    assert len(more.history) == 4 and not more.stopped_early
+
+
 def test_cosine_schedule_factor_falls_from_one_to_lr_final() -> None:
     cfg = TrainConfig(epochs=4, lr_schedule="cosine", lr_final=0.1)
     factors = [cfg.lr_factor(epoch, step, 10) for epoch in range(1, 5) for step in range(10)]

@@ -95,7 +95,11 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
                        cfg: TrainConfig = TrainConfig(), model_cfg: SlotEncoderConfig | None = None,
                        resume: bool = False, device: str = "auto", progress: bool = True,
                        keep: str = "best") -> dict[str, Any]:
-    """Train until ``steps`` total steps or ``minutes`` of wall clock (this call), whichever first.
+    """Train until ``steps`` total steps or ``minutes`` of training wall clock, whichever first.
+
+    Both budgets are totals over the run: a resumed state's steps and trained time count
+    (``trained_s``, as of its last validation), so an interrupted run resumed with the same
+    flags stops where the uninterrupted one would have, not a whole budget later.
 
     ``keep``: "best" (the best validation score) or "last" (the latest weights) goes to ``out``.
     Returns the training info of that checkpoint (also stored in it under ``info``).
@@ -136,7 +140,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     vpix, _, vmasks = val.batch(vrows)
     supervised = objective == "supervised"
     t_start, cpu_start = time.monotonic(), time.process_time()
-    deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
+    deadline = t_start + 60.0 * minutes - trained_s if minutes is not None else math.inf
     target = steps if steps is not None else None
     bar = tqdm(total=target, initial=step, disable=not progress, desc=f"train {objective}",
                unit="step", dynamic_ncols=True)

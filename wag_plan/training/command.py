@@ -40,7 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--max-minutes", type=float, default=None,
-                   help="stop after this much wall time: the running epoch ends early, is validated and "
+                   help="stop after this much training wall time in total (with --resume, the epochs of "
+                        "earlier calls count): the running epoch ends early, is validated and "
                         "checkpointed; --resume then goes on with the next epoch")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's own, one per core); give fewer when another job "

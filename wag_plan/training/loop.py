@@ -87,10 +87,14 @@ def optimizer_param_groups(model: LatentPredictor, cfg: TrainConfig) -> list[dic
 
 
 class _Budget:
-    """Wall-clock limit, agreed on by all processes (else one would wait forever for the others)."""
+    """Wall-clock limit, agreed on by all processes (else one would wait forever for the others).
 
-    def __init__(self, max_minutes: float | None, ctx: Distributed) -> None:
-        self.deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+    ``spent_s``: what earlier calls of a resumed run already trained (its epochs' seconds), so
+    that ``max_minutes`` is the run's total and a resumed run stops where an uninterrupted one would.
+    """
+
+    def __init__(self, max_minutes: float | None, ctx: Distributed, spent_s: float = 0.0) -> None:
+        self.deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes - spent_s
         self.ctx = ctx
 
     def exhausted(self) -> bool:
@@ -252,9 +256,12 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
                        "train_windows": len(train_windows), "val_windows": len(val_windows),
                        "world_size": ctx.world_size},
               "epoch_definition": "one pass over all full global batches of the train split's windows"}
-    budget = _Budget(options.max_minutes, ctx)
-    stopped_early = False
-    for epoch in range(start_epoch, cfg.epochs + 1):
+    budget = _Budget(options.max_minutes, ctx, spent_s=sum(float(row["seconds"]) for row in history))
+    # A resumed run whose budget earlier calls already spent trains no further.
+    spent = bool(history) and budget.exhausted()
+    stopped_early = spent and len(history) < cfg.epochs
+    last_epoch = start_epoch - 1 if spent else cfg.epochs
+    for epoch in range(start_epoch, last_epoch + 1):
         epoch_start = time.monotonic()
         train_losses, n_batches, cut = _train_epoch(wrapped, model, optimizer, train_windows, cfg, epoch, ctx,
                                                     budget, options.progress)
