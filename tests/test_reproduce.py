@@ -31,12 +31,17 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
     assert set(provenance["stages"]) >= {"collect", "train-encoder", "encode", "train", "train-proposal",
                                            "evaluate", "evaluate-cem-policy", "evaluate-policy",
+                                           "evaluate-policy-closed-loop",
                                            "evaluate-cem-policy-trust", "evaluate-oracle-cem-policy"}
     assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
     assert all("git_commit" in stage for name, stage in provenance["stages"].items() if name != "assemble")
     assert provenance["dataset"]["stats"]["episodes"] == 5
     assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
     assert provenance["evaluate_policy"]["planner"] == "policy"
+    closed = provenance["evaluate_policy_closed_loop"]
+    assert closed["planner"] == "policy" and closed["protocol"]["execute_blocks"] == 1
+    assert closed["proposal_query"] == {"late_blocks": 1}  # the pipeline's policy is horizon conditioned
+    assert provenance["proposal"]["training_log"]["proposal_config"]["horizon_conditioned"]
     assert provenance["evaluate_cem_policy"]["planner"] == "cem-policy"
     assert provenance["evaluate_cem_policy_trust"]["cost"]["proposal_weight"] == 3.0
     assert provenance["evaluate_oracle_cem_policy"]["model"] == "oracle"
@@ -49,7 +54,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     # A second run finds every stage done and re-runs none of them.
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count("done earlier, skipped") == 13
+    assert second.stdout.count("done earlier, skipped") == 14
 
     # --rerun-from runs that stage and the later ones again; their old outputs are kept aside.
     third = _reproduce(out, "--rerun-from", "evaluate-policy")

@@ -3,11 +3,11 @@
 Stages run in order, each one an ordinary ``wag-plan`` command (so every
 figure can be rerun by hand): collect, data-stats, train-encoder,
 encoder-report, encode, train, train-proposal, export-episodes, then the
-checkpoint folder is assembled and evaluated five ways (the published CEM
+checkpoint folder is assembled and evaluated six ways (the published CEM
 protocol, the headline; CEM started from the proposal policy; the proposal
-policy alone; CEM from the policy in a trust region; and the oracle, the true
-simulator, with CEM from the policy: the planner's ceiling), and its
-``provenance.json`` written.
+policy alone, executing each plan whole and replanned every block; CEM from
+the policy in a trust region; and the oracle, the true simulator, with CEM from
+the policy: the planner's ceiling), and its ``provenance.json`` written.
 
 Three predictor settings differ from the paper's PushT table, all measured
 (README, Results): T_p = 5 (the planning horizon; with the paper's 3 the
@@ -68,6 +68,10 @@ class ReproduceConfig:
     # Results, item 8).
     lambda_mask: float = 0.0
     proposal_epochs: int = 10
+    # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block:
+    # closed loop it solved 66.7% / 60.7% of seeds 0 1 2 / 3 4 5 against the fixed-horizon policy's
+    # 64.0% / 54.7% executed whole (README, Planners beyond the published CEM).
+    proposal_horizon_conditioned: bool = True
     trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     eval_episodes: int = 50
@@ -127,6 +131,7 @@ def _paths(out: Path) -> dict[str, Path]:
         "proposal_run": out / "proposal",
         "eval_cem_policy": out / "eval-cem-policy",
         "eval_policy": out / "eval-policy",
+        "eval_policy_closed_loop": out / "eval-policy-closed-loop",
         "eval_cem_policy_trust": out / "eval-cem-policy-trust",
         "eval_oracle_cem_policy": out / "eval-oracle-cem-policy",
         "checkpoint": out / "checkpoint",
@@ -180,14 +185,16 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
                                  "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
-                                 "--device", cfg.device,
-                                 "--seed", str(cfg.seed), "--no-progress"],
+                                 "--device", cfg.device, "--seed", str(cfg.seed), "--no-progress",
+                                 *(["--horizon-conditioned"] if cfg.proposal_horizon_conditioned else [])],
               "--resume", p["proposal_run"] / "last.pt", outputs=(p["proposal_run"],)),
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None, outputs=(ckpt / "episodes.npz",)),
         evaluate_stage("evaluate", [], p["eval"], budget),
         evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
         evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
+        evaluate_stage("evaluate-policy-closed-loop", ["--planner", "policy", "--execute-blocks", "1"],
+                       p["eval_policy_closed_loop"], []),
         evaluate_stage("evaluate-cem-policy-trust",
                        ["--planner", "cem-policy", "--proposal-weight", str(cfg.trust_region_weight)],
                        p["eval_cem_policy_trust"], budget),
@@ -276,6 +283,7 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "evaluate": _summary(results),
         "evaluate_cem_policy": _summary(_read_json(p["eval_cem_policy"] / "results.json") or {}),
         "evaluate_policy": _summary(_read_json(p["eval_policy"] / "results.json") or {}),
+        "evaluate_policy_closed_loop": _summary(_read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
         "evaluate_cem_policy_trust": _summary(_read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
         "evaluate_oracle_cem_policy": _summary(_read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
     }
@@ -352,6 +360,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lambda-mask", type=float, default=defaults.lambda_mask,
                    help="weight of the masked-state loss (paper: 1.0)")
     p.add_argument("--proposal-epochs", type=int, default=defaults.proposal_epochs)
+    p.add_argument("--proposal-horizon-conditioned", action=argparse.BooleanOptionalAction,
+                   default=defaults.proposal_horizon_conditioned,
+                   help="train the proposal policy with --horizon-conditioned (default on; --no-... for the "
+                        "fixed 25-step policy)")
     p.add_argument("--trust-region-weight", type=float, default=defaults.trust_region_weight,
                    help="--proposal-weight of the evaluate-cem-policy-trust stage")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
@@ -390,7 +402,9 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           proposal_epochs=args.proposal_epochs, trust_region_weight=args.trust_region_weight,
+                           proposal_epochs=args.proposal_epochs,
+                           proposal_horizon_conditioned=args.proposal_horizon_conditioned,
+                           trust_region_weight=args.trust_region_weight,
                            eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                            eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
                            device=args.device)
