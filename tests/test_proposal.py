@@ -100,6 +100,12 @@ def test_training_learns_resumes_exactly_and_refuses_a_second_run(data_dir: Path
     assert [r["val_loss"] for r in resumed["history"]] == [r["val_loss"] for r in straight["history"]]
     with pytest.raises(ValueError, match="already holds a run"):
         train_proposal(data_dir, tmp_path / "split", cfg, TINY, progress=False)
+    # --max-minutes is the run's total: a resume whose earlier epochs took longer trains no epoch more.
+    spent_min = sum(r["seconds"] for r in resumed["history"]) / 60
+    longer = ProposalTrainConfig(epochs=5, batch_size=32, lr=3e-3)
+    again = train_proposal(data_dir, tmp_path / "split", longer, TINY, resume=True, progress=False,
+                           max_minutes=0.5 * spent_min)
+    assert len(again["history"]) == 3
     loaded = load_proposal(tmp_path / "straight" / "best.pt", requested=TINY)
     assert loaded.epoch == straight["best_epoch"] and not loaded.policy.training
     assert loaded.stats.slot_mean  # it normalises slots as the predictor does

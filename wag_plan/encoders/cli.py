@@ -79,7 +79,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--keep", choices=("best", "last"), default="best",
                    help="write the best-validation-score weights (default) or the latest ones to --out")
     p.add_argument("--kind", choices=("supervised", "unsupervised", "state"), default="supervised")
-    p.add_argument("--minutes", type=float, help="wall-clock training budget of the run in total: with --resume, the time the saved "
+    p.add_argument("--minutes", type=float,
+                   help="wall-clock training budget of the run in total: with --resume, the time the saved "
                         "state already trained counts (0 writes the state's weights without training)")
     p.add_argument("--steps", type=int, help="total number of training steps")
     p.add_argument("--batch-size", type=int)

@@ -128,6 +128,9 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     header = {"proposal_config": model_cfg.to_dict(), "train_config": asdict(cfg), "encoder_hash": encoder_hash,
               "data_dir": str(data_dir), "train_windows": len(train_w), "val_windows": len(val_w)}
     for epoch in range(start_epoch, cfg.epochs + 1):
+        # The budget is the run's total: a resumed run counts the epochs of earlier calls.
+        if max_minutes is not None and history and sum(row["seconds"] for row in history) >= 60 * max_minutes:
+            break
         t0 = time.monotonic()
         policy.train()
         torch.manual_seed(cfg.seed * 1_000 + epoch)
@@ -158,8 +161,6 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         if progress:
             tqdm.write(f"proposal epoch {epoch}: train {history[-1]['train_loss']:.4f} val {val:.4f} "
                        f"(zero actions {zero_val:.4f}){' best' if improved else ''}")
-        if max_minutes is not None and time.monotonic() - started > 60 * max_minutes:
-            break
     header.setdefault("val_loss_of_zero_actions", float("nan"))
     return {**header, "best_epoch": best_epoch, "best_val_loss": best_val, "history": history,
             "seconds": time.monotonic() - started}
@@ -196,7 +197,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "replanned every block (`evaluate --planner policy --execute-blocks 1`)")
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="start no epoch once the run's epochs (earlier calls' included) took this long")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's own, one per core); give fewer when another job "
                         "shares the cores: oversubscribed threads ran epochs 4-8x slower here")
