@@ -10,7 +10,8 @@ from pathlib import Path
 import torch
 
 TINY = ["--episodes", "3", "--val-episodes", "2", "--episode-steps", "60", "--encoder-kind", "state",
-        "--predictor-epochs", "1", "--predictor-batch-size", "16", "--proposal-epochs", "1", "--eval-seeds", "0", "--eval-episodes", "2",
+        "--predictor-epochs", "1", "--predictor-batch-size", "16", "--proposal-epochs", "1",
+        "--proposal-width", "32", "--proposal-hidden-layers", "1", "--eval-seeds", "0", "--eval-episodes", "2",
         "--eval-samples", "20", "--eval-iterations", "2", "--device", "cpu", "--workers", "1"]
 
 
@@ -41,12 +42,15 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     closed = provenance["evaluate_policy_closed_loop"]
     assert closed["planner"] == "policy" and closed["protocol"]["execute_blocks"] == 1
     assert closed["proposal_query"] == {"late_blocks": 1}  # the pipeline's policy is horizon conditioned
-    assert provenance["proposal"]["training_log"]["proposal_config"]["horizon_conditioned"]
+    proposal_config = provenance["proposal"]["training_log"]["proposal_config"]
+    assert proposal_config["horizon_conditioned"] and proposal_config["width"] == 32
     assert provenance["evaluate_cem_policy"]["planner"] == "cem-policy"
     assert provenance["evaluate_cem_policy_trust"]["cost"]["proposal_weight"] == 3.0
     assert provenance["evaluate_oracle_cem_policy"]["model"] == "oracle"
     assert provenance["predictor"]["training_log"]["predictor_config"]["pred_len"] == 5
     assert provenance["predictor"]["training_log"]["predictor_config"]["lambda_mask"] == 0.0
+    assert provenance["predictor"]["training_log"]["predictor_config"]["masking"] == "none"
+    assert provenance["predictor"]["training_log"]["train_config"]["lr_schedule"] == "cosine"
     assert provenance["versions"]["torch"] == torch.__version__
     # The shipped files load with weights_only=True.
     torch.load(ckpt / "wag.pt", weights_only=True)

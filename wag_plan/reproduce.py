@@ -9,13 +9,15 @@ policy alone, executing each plan whole and replanned every block; CEM from
 the policy in a trust region; and the oracle, the true simulator, with CEM from
 the policy: the planner's ceiling), and its ``provenance.json`` written.
 
-Three predictor settings differ from the paper's PushT table, all measured
-(README, Results): T_p = 5 (the planning horizon; with the paper's 3 the
-rollout past step 3 is untrained and the planner exploits it),
+Five predictor settings differ from the paper's PushT table, all measured
+(README, Results and World model): T_p = 5 (the planning horizon; with the
+paper's 3 the rollout past step 3 is untrained and the planner exploits it),
 ``--action-edges all`` (with the paper's pure KNN graph the slots rarely pick
-the action token, and val loss is twice as high) and ``--lambda-mask 0``
+the action token, and val loss is twice as high), ``--lambda-mask 0``
 (without the masked-state loss the future val loss is lower and every WaG
-planner succeeds more often).
+planner succeeds more often), ``--masking none`` (with L_mask off, masking
+only hides a slot in training that planning never hides) and a cosine
+learning-rate schedule that ends within the time cap.
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
 its command line and wall time). Rerunning the same command skips finished
@@ -58,7 +60,9 @@ class ReproduceConfig:
     # finds the block within 17.0 px instead of 24.4 px on the same training run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
-    predictor_epochs: int = 30
+    # A cosine schedule over this many epochs, sized so that it ends within the time cap on 2 cores
+    # (~170 s an epoch): the run then finishes at its lowest rate (README, World model).
+    predictor_epochs: int = 14
     predictor_batch_size: int = 256
     predictor_minutes: float = 45.0
     pred_len: int = 5
@@ -67,10 +71,19 @@ class ReproduceConfig:
     # to 0.092 and WaG + CEM rose from 16.0% to 24.7% on seeds 0 1 2 in a 20-minute trial (README,
     # Results, item 8).
     lambda_mask: float = 0.0
-    proposal_epochs: int = 10
-    # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block:
-    # closed loop it solved 66.7% / 60.7% of seeds 0 1 2 / 3 4 5 against the fixed-horizon policy's
-    # 64.0% / 54.7% executed whole (README, Planners beyond the published CEM).
+    # With L_mask off, the paper's masking only hides a history slot in training, which the planner's
+    # unmasked rollout never does. Off, with the cosine schedule, 11 epochs reached an (unmasked)
+    # val loss of 0.146 against the masked cosine run's rollout loss of 0.169 and the constant-rate
+    # run's 0.181 (`runs/wag_cosine_nomask`; README, World model).
+    masking: str = "none"
+    lr_schedule: str = "cosine"
+    lr_final: float = 0.05
+    # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block; a
+    # wider, deeper MLP trained longer than the first policy's 512 x 2 for 10 epochs, whose val loss
+    # it beat from epoch 4 on (README, Planners beyond the published CEM).
+    proposal_epochs: int = 20
+    proposal_width: int = 1024
+    proposal_hidden_layers: int = 3
     proposal_horizon_conditioned: bool = True
     trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
     eval_seeds: tuple[int, ...] = (0, 1, 2)
@@ -181,10 +194,13 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
                         "--seed", str(cfg.seed), "--pred-len", str(cfg.pred_len),
                         "--lambda-mask", str(cfg.lambda_mask), "--no-progress",
-                        *(["--action-edges", cfg.action_edges] if cfg.predictor == "wag" else [])],
+                        "--lr-schedule", cfg.lr_schedule, "--lr-final", str(cfg.lr_final),
+                        *(["--action-edges", cfg.action_edges, "--masking", cfg.masking]
+                          if cfg.predictor == "wag" else [])],
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
                                  "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
+                                 "--width", str(cfg.proposal_width), "--hidden-layers", str(cfg.proposal_hidden_layers),
                                  "--device", cfg.device, "--seed", str(cfg.seed), "--no-progress",
                                  *(["--horizon-conditioned"] if cfg.proposal_horizon_conditioned else [])],
               "--resume", p["proposal_run"] / "last.pt", outputs=(p["proposal_run"],)),
@@ -359,7 +375,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="WaG's action edges (paper: graph)")
     p.add_argument("--lambda-mask", type=float, default=defaults.lambda_mask,
                    help="weight of the masked-state loss (paper: 1.0)")
+    p.add_argument("--masking", choices=("centrality", "temporal", "random", "none"), default=defaults.masking,
+                   help="WaG's history masking in training (paper: centrality)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=defaults.lr_schedule,
+                   help="the predictor's learning-rate schedule (paper: constant)")
+    p.add_argument("--lr-final", type=float, default=defaults.lr_final,
+                   help="with --lr-schedule cosine: the final rate as a fraction of the base")
     p.add_argument("--proposal-epochs", type=int, default=defaults.proposal_epochs)
+    p.add_argument("--proposal-width", type=int, default=defaults.proposal_width)
+    p.add_argument("--proposal-hidden-layers", type=int, default=defaults.proposal_hidden_layers)
     p.add_argument("--proposal-horizon-conditioned", action=argparse.BooleanOptionalAction,
                    default=defaults.proposal_horizon_conditioned,
                    help="train the proposal policy with --horizon-conditioned (default on; --no-... for the "
@@ -402,7 +426,9 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           proposal_epochs=args.proposal_epochs,
+                           masking=args.masking, lr_schedule=args.lr_schedule, lr_final=args.lr_final,
+                           proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
+                           proposal_hidden_layers=args.proposal_hidden_layers,
                            proposal_horizon_conditioned=args.proposal_horizon_conditioned,
                            trust_region_weight=args.trust_region_weight,
                            eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
