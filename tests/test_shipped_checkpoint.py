@@ -41,10 +41,11 @@ def test_provenance_records_how_it_was_made() -> None:
         assert key in provenance, key
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
     for stage in ("collect", "train-encoder", "encode", "train", "train-proposal", "evaluate",
-                  "evaluate-cem-policy", "evaluate-policy"):
+                  "evaluate-cem-policy", "evaluate-policy", "evaluate-policy-closed-loop"):
         assert provenance["stages"][stage]["status"] == "finished" and provenance["stages"][stage]["wall_s"] > 0
-    for run in ("evaluate", "evaluate_cem_policy", "evaluate_policy"):
+    for run in ("evaluate", "evaluate_cem_policy", "evaluate_policy", "evaluate_policy_closed_loop"):
         assert 0.0 <= provenance[run]["mean_success_rate"] <= 1.0
+    assert provenance["evaluate_policy_closed_loop"]["protocol"]["execute_blocks"] == 1
     # The published protocol is the headline: the default evaluate is CEM on seeds 0 1 2.
     assert provenance["evaluate"]["planner"] == "cem" and provenance["evaluate"]["planner_budget"] == "300/30/30"
     assert provenance["encoder"]["metrics"]["fg_ari"] > 0.5
@@ -57,6 +58,8 @@ def test_a_small_evaluate_runs_on_it(tmp_path: Path) -> None:
     results = json.loads((out / "results.json").read_text())
     assert results["seeds"][0]["episodes"] == 2 and len(results["records"]) == 2
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(CHECKPOINT), "--episodes", "2", "--planner", "policy",
-                 "--out", str(tmp_path / "policy"), "--device", "cpu", "--no-progress"]) == 0
+                 "--execute-blocks", "1", "--out", str(tmp_path / "policy"), "--device", "cpu", "--no-progress"]) == 0
+    closed = json.loads((tmp_path / "policy" / "results.json").read_text())
+    assert closed["proposal_query"] == {"late_blocks": 1}  # the shipped policy is horizon conditioned
     with pytest.raises(SystemExit):
         main(["evaluate", "--checkpoint", str(CHECKPOINT), "--planner", "nonsense"])
