@@ -60,8 +60,8 @@ class ReproduceConfig:
     # finds the block within 17.0 px instead of 24.4 px on the same training run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
-    # A cosine schedule over this many epochs, sized so that it ends within the time cap on 2 cores
-    # (~170 s an epoch): the run then finishes at its lowest rate (README, World model).
+    # A cosine schedule over this many epochs, sized so that it ends well within the time cap on 2
+    # cores (133 s an epoch without the masking: 31 min): the run finishes at its lowest rate.
     predictor_epochs: int = 14
     predictor_batch_size: int = 256
     predictor_minutes: float = 45.0
