@@ -41,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.atomic_io import write_json_atomic
+from wag_plan.model.config import MASKING_KINDS
+from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
 
@@ -377,9 +379,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="WaG's action edges (paper: graph)")
     p.add_argument("--lambda-mask", type=float, default=defaults.lambda_mask,
                    help="weight of the masked-state loss (paper: 1.0)")
-    p.add_argument("--masking", choices=("centrality", "temporal", "random", "none"), default=defaults.masking,
+    p.add_argument("--masking", choices=MASKING_KINDS, default=defaults.masking,
                    help="WaG's history masking in training (paper: centrality)")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=defaults.lr_schedule,
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
                    help="the predictor's learning-rate schedule (paper: constant)")
     p.add_argument("--lr-final", type=float, default=defaults.lr_final,
                    help="with --lr-schedule cosine: the final rate as a fraction of the base")
