@@ -57,7 +57,9 @@ class ReproduceConfig:
     val_episodes: int = 150
     episode_steps: int = 200
     encoder_kind: str = "supervised"
-    encoder_minutes: float = 40.0
+    # The 60 minutes: resumed from the 40-minute run to 60 in all, its decoder masks reached
+    # fg-ARI 0.910 (0.899 at 40); the lr schedule counts steps, so a fresh 60-minute run is the same.
+    encoder_minutes: float = 60.0
     # The latest encoder weights, not the best attention-mask score: a ridge readout from their slots
     # finds the block within 17.0 px instead of 24.4 px on the same training run (README, Object encoder).
     encoder_keep: str = "last"
