@@ -144,3 +144,22 @@ def test_keep_last_writes_the_latest_weights_even_with_nothing_left_to_train(dat
         assert torch.equal(last["state_dict"][name], tensor), name
     with pytest.raises(ValueError, match="keep"):
         train_slot_encoder(data, out, steps=1, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="first")
+
+
+def test_metrics_read_the_decoders_masks_and_attention_ones_are_prefixed(data):
+    """The targets are judged on what the slots alone draw (the decoder); the attention masks keep
+    their own, prefixed, metrics."""
+    from wag_plan.encoders.frames import FrameSplit
+    from wag_plan.encoders.metrics import decomposition_metrics
+    from wag_plan.encoders.training import evaluate, predict_masks
+    torch.manual_seed(0)
+    model = SlotAutoencoder(SMALL)
+    pixels, _, masks = FrameSplit(data, "val").batch(np.arange(16))
+    attn, dec, _ = predict_masks(model, pixels)
+    m = evaluate(model, pixels, masks)
+    from_decoder = decomposition_metrics(masks, dec)
+    from_attention = decomposition_metrics(masks, attn)
+    assert from_decoder["fg_ari"] != from_attention["fg_ari"]  # else this test could not tell them apart
+    assert m["fg_ari"] == pytest.approx(from_decoder["fg_ari"])
+    assert m["attn_fg_ari"] == pytest.approx(from_attention["fg_ari"])
+    assert m["iou_block"] == pytest.approx(from_decoder["iou_block"])

@@ -60,8 +60,9 @@ class ReproduceConfig:
     # The issue's 60 minutes: resumed from the 40-minute run to 60 in all, its decoder masks reached
     # fg-ARI 0.910 (0.899 at 40); the lr schedule counts steps, so a fresh 60-minute run is the same.
     encoder_minutes: float = 60.0
-    # The latest encoder weights, not the best attention-mask score: a ridge readout from their slots
-    # finds the block within 17.0 px instead of 24.4 px on the same training run (README, Object encoder).
+    # The latest encoder weights: the best attention-mask score (the selection of earlier versions)
+    # picked weights whose slots found the block within 24.4 px against the last weights' 17.0 px; the
+    # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
     # A cosine schedule over this many epochs, sized so that it ends well within the time cap on 2

@@ -37,7 +37,7 @@ def _train(args: argparse.Namespace) -> int:
                               cfg=cfg, resume=args.resume, device=args.device, keep=args.keep)
     v = info["val"]
     print(f"{args.keep} checkpoint {args.out}: step {info['step']} ({info['train_s'] / 60:.1f} min) "
-          f"fg_ari {v['fg_ari']:.3f} iou agent {v['iou_agent']:.3f} block {v['iou_block']:.3f} "
+          f"decoder masks: fg_ari {v['fg_ari']:.3f} iou agent {v['iou_agent']:.3f} block {v['iou_block']:.3f} "
           f"order {v['slot_order_consistency']:.3f}; trained {info['total_steps']} steps in all")
     return 0
 

@@ -1,15 +1,13 @@
 """Training loop of the slot encoder: time / step budget, validation, best checkpoint, resume.
 
-``out`` receives the best checkpoint so far (by :func:`metrics.validation_score` on
-held-out val frames), or with ``keep="last"`` the latest validated one; ``out`` +
-``.state.pt`` holds the latest model, optimiser and counters so ``resume=True``
+``out`` receives the best checkpoint so far (by :func:`metrics.validation_score` of the
+decoder's masks on held-out val frames), or with ``keep="last"`` the latest validated one;
+``out`` + ``.state.pt`` holds the latest model, optimiser and counters so ``resume=True``
 continues where an interrupted run stopped.
 
-Why ``keep="last"`` exists (README, Object encoder): the validation score reads the
-attention masks, whose 32 x 32 grid caps it at about 0.85 within minutes, so its
-maximum is an early, noisy pick; the decoder's masks, drawn from the slots alone,
-keep improving to the end of the budget, and so does how precisely the slots
-locate the block.
+The score reads the decoder's masks, which it draws from the slots alone, not the attention
+masks: those are capped near 0.85 by their 32 x 32 grid within minutes, so their maximum was an
+early, noisy pick whose slots located the block 30% less precisely (README, Object encoder).
 """
 
 from __future__ import annotations
@@ -34,6 +32,7 @@ from wag_plan.encoders.slot_attention import SlotAutoencoder, SlotEncoderConfig,
 
 STATE_SUFFIX = ".state.pt"
 TRAIN_STATE_KIND = "slot_encoder_train_state"
+SCORE_OF = "decoder masks"  # what the saved best_score measured; an older state's is not comparable
 
 
 @dataclass(frozen=True)
@@ -78,14 +77,15 @@ def predict_masks(model: SlotAutoencoder, pixels: np.ndarray, batch_size: int = 
 
 
 def evaluate(model: SlotAutoencoder, pixels: np.ndarray, masks: np.ndarray) -> dict[str, Any]:
-    """Metrics of the attention masks (which slot holds each pixel: the binding the planner relies on)
-    and, prefixed ``dec_``, of the decoder's alpha masks (what ``decode(slots)`` draws from slots alone)."""
+    """Metrics of the decoder's alpha masks (what ``decode(slots)`` draws from the slots alone, so
+    what the planner's latents hold; Slot Attention's usual evaluation) and, prefixed ``attn_``, of
+    the attention masks (which slot claimed each pixel while encoding)."""
     attn, dec, recon = predict_masks(model, pixels)
-    res = decomposition_metrics(masks, attn)
+    res = decomposition_metrics(masks, dec)
     res["score"] = validation_score(res)
-    d = decomposition_metrics(masks, dec)
-    res.update({f"dec_{k}": v for k, v in d.items() if k != "n_frames"})
-    res["dec_score"] = validation_score(d)
+    a = decomposition_metrics(masks, attn)
+    res.update({f"attn_{k}": v for k, v in a.items() if k != "n_frames"})
+    res["attn_score"] = validation_score(a)
     res["recon_mse"] = float((((recon.astype(np.float32) - pixels) / 127.5) ** 2).mean())
     return res
 
@@ -101,7 +101,8 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     (``trained_s``, as of its last validation), so an interrupted run resumed with the same
     flags stops where the uninterrupted one would have, not a whole budget later.
 
-    ``keep``: "best" (the best validation score) or "last" (the latest weights) goes to ``out``.
+    ``keep``: "best" (the best validation score of the decoder's masks) or "last" (the latest
+    weights) goes to ``out``.
     Returns the training info of that checkpoint (also stored in it under ``info``).
     """
     if steps is None and minutes is None:
@@ -131,6 +132,8 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         model.load_state_dict(st["state_dict"])
         opt.load_state_dict(st["optimizer"])
         step, trained_s, best_score, history = st["step"], st["trained_s"], st["best_score"], list(st["history"])
+        if st.get("score_of") != SCORE_OF:  # a state from when the score read the attention masks
+            best_score = -math.inf
         cpu_s = st.get("trained_cpu_s", 0.0)
         rng = np.random.default_rng([cfg.seed, step])   # fresh but reproducible stream after a resume
     elif resume:
@@ -154,12 +157,13 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         now_cpu = cpu_s + time.process_time() - cpu_start
         entry = {"step": step, "train_s": round(now_s, 1), "train_cpu_s": round(now_cpu, 1), **{k: m[k] for k in
                  ("score", "fg_ari", "iou_agent", "iou_block", "iou_goal_zone", "slot_order_consistency",
-                  "dec_score", "dec_fg_ari", "dec_iou_agent", "dec_iou_block", "recon_mse")}}
+                  "attn_score", "attn_fg_ari", "attn_iou_agent", "attn_iou_block", "recon_mse")}}
         history.append(entry)
-        bar.write(f"[val] step {step} t={now_s / 60:.1f} min (cpu {now_cpu / 60:.1f}) score {m['score']:.3f} fg_ari {m['fg_ari']:.3f} "
-                  f"iou agent {m['iou_agent']:.3f} block {m['iou_block']:.3f} goal {m['iou_goal_zone']:.3f} "
-                  f"order {m['slot_order_consistency']:.3f} | decoder fg_ari {m['dec_fg_ari']:.3f} iou agent "
-                  f"{m['dec_iou_agent']:.3f} block {m['dec_iou_block']:.3f} | mse {m['recon_mse']:.4f}")
+        bar.write(f"[val] step {step} t={now_s / 60:.1f} min (cpu {now_cpu / 60:.1f}) score {m['score']:.3f} "
+                  f"fg_ari {m['fg_ari']:.3f} iou agent {m['iou_agent']:.3f} block {m['iou_block']:.3f} goal "
+                  f"{m['iou_goal_zone']:.3f} order {m['slot_order_consistency']:.3f} | attention fg_ari "
+                  f"{m['attn_fg_ari']:.3f} iou agent {m['attn_iou_agent']:.3f} block {m['attn_iou_block']:.3f} "
+                  f"| mse {m['recon_mse']:.4f}")
         improved = m["score"] > best_score
         best_score = max(best_score, m["score"])
         if improved or keep == "last":
@@ -171,7 +175,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         save_torch_atomic(state_path, {"kind": TRAIN_STATE_KIND, "config": asdict(model_cfg),
                                        "state_dict": model.state_dict(), "optimizer": opt.state_dict(),
                                        "step": step, "trained_s": now_s, "trained_cpu_s": now_cpu,
-                                       "best_score": best_score,
+                                       "best_score": best_score, "score_of": SCORE_OF,
                                        "history": history})
 
     model.train()
