@@ -94,5 +94,5 @@ def test_a_negative_loss_weight_is_refused_before_any_stage_runs(tmp_path: Path)
     refused = _reproduce(tmp_path / "run", "--lambda-mask", "-1")
     assert refused.returncode == 2 and "--lambda-mask and --trust-region-weight must be >= 0" in refused.stderr
     refused = _reproduce(tmp_path / "run", "--lr-final", "2")
-    assert refused.returncode == 2 and "--lr-final must be in (0, 1]" in refused.stderr
+    assert refused.returncode == 2 and "--lr-final is a fraction of the base rate, in [0, 1]" in refused.stderr
     assert not (tmp_path / "run").exists()

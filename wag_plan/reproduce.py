@@ -103,8 +103,8 @@ class ReproduceConfig:
         if self.lambda_mask < 0 or self.trust_region_weight < 0:
             raise ValueError(f"--lambda-mask and --trust-region-weight must be >= 0, got {self.lambda_mask} and "
                              f"{self.trust_region_weight}")
-        if not 0.0 < self.lr_final <= 1.0:
-            raise ValueError(f"--lr-final must be in (0, 1], got {self.lr_final}")
+        if not 0.0 <= self.lr_final <= 1.0:  # the range TrainConfig accepts
+            raise ValueError(f"--lr-final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
 
 
 class StageFailed(RuntimeError):
