@@ -74,7 +74,7 @@ class ReproduceConfig:
     action_edges: str = "all"
     # The paper weighs its masked-state loss 1.0. Without it (0.0) the future val loss fell from 0.117
     # to 0.092 and WaG + CEM rose from 16.0% to 24.7% on seeds 0 1 2 in a 20-minute trial (README,
-    # Results, item 8).
+    # Earlier checkpoints, item 8).
     lambda_mask: float = 0.0
     # With L_mask off, the paper's masking only hides a history slot in training, which the planner's
     # unmasked rollout never does. Off, with the cosine schedule, 11 epochs reached an (unmasked)
