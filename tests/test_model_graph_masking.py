@@ -73,9 +73,22 @@ def test_centrality_scores_hand_computed() -> None:
 def test_temporal_dynamics_scores_hand_computed() -> None:
     # Changed neighbours, step 0->1: [1, 0, 1, 1]; step 1->2: [0, 1, 1, 1] -> [1, 1, 2, 2].
     graph = _graph(STEPS)
-    assert temporal_dynamics_scores(graph.membership(), k=2).tolist() == [[1.0, 1.0, 2.0, 2.0]]
-    mask = TemporalDynamicsMasker(n_slots=4, budget=1, scope="instance", k=2).select(graph)
+    assert temporal_dynamics_scores(graph.membership()).tolist() == [[1.0, 1.0, 2.0, 2.0]]
+    mask = TemporalDynamicsMasker(n_slots=4, budget=1, scope="instance").select(graph)
     assert mask.tolist() == [[False, False, True, False]]  # tie between 2 and 3 -> the lower index
+
+
+def test_temporal_dynamics_counts_lost_neighbours_whatever_the_set_size() -> None:
+    """A stable neighbour set scores 0, with or without an extra action edge or a repeated draw."""
+    stable = [[[1, 2], [0, 2], [0, 1], [0, 1]]] * 3
+    plain = temporal_dynamics_scores(_graph(stable).membership())
+    assert plain.tolist() == [[0.0, 0.0, 0.0, 0.0]]
+    with_action = torch.tensor([[[n + [3] for n in step] for step in stable]])  # every node also -> node 3
+    graph = Graph(with_action, torch.ones(with_action.shape))
+    assert temporal_dynamics_scores(graph.membership()).tolist() == [[0.0, 0.0, 0.0, 0.0]]
+    repeated = torch.tensor([[[[1, 1], [0, 2], [0, 1], [0, 1]]] * 3])  # node 0 drew node 1 twice
+    graph = Graph(repeated, torch.ones(repeated.shape))
+    assert temporal_dynamics_scores(graph.membership()).tolist() == [[0.0, 0.0, 0.0, 0.0]]
 
 
 def test_only_object_slots_are_masked() -> None:

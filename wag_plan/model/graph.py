@@ -143,7 +143,7 @@ class ActionToAllGraph:
     """Another constructor's graph plus one fixed edge from the action token (the LAST node) to
     every node, with weight 1.
 
-    Why: with K = 2 cosine neighbours among 7 nodes, a trained WaG's slots may never pick the
+    Why: with K = 2 cosine neighbours among the 6 nodes of a step, a trained WaG's slots may never pick the
     action token, and then no action reaches the objects (measured on our PushT checkpoint: the
     predicted slots did not change at all with the candidate actions). The latent edges among
     the other nodes are untouched. Not for graphs over slots alone (no action node there).

@@ -54,15 +54,21 @@ def centrality_scores(membership: Tensor) -> Tensor:
     return (membership & off_diagonal).sum(dim=(1, 2)).to(torch.float32)
 
 
-def temporal_dynamics_scores(membership: Tensor, k: int) -> Tensor:
-    """Temporal dynamics d_i = sum over consecutive history steps of K - |N_t^i & N_{t-1}^i| (Eq. 3).
+def temporal_dynamics_scores(membership: Tensor) -> Tensor:
+    """Temporal dynamics d_i = sum over consecutive history steps of the neighbours of i at t-1 that
+    are not its neighbours at t (Eq. 3: K - |N_t^i & N_{t-1}^i| for a K-NN graph).
 
-    The first history step has no predecessor, so the sum runs over the
-    T_h - 1 transitions inside the history.
+    Counting the actual neighbour set, not K, keeps the score right for constructors whose sets
+    are not K distinct nodes: the action edge of ``ActionToAllGraph`` (K + 1 neighbours) and
+    repeated draws of ``UniformIidGraph``. With K in their place, a slot whose stable set held
+    the action token scored 1 higher than one whose stable set did not.
+    The first history step has no predecessor, so the sum runs over the T_h - 1 transitions
+    inside the history.
     membership: (batch, time, n_nodes, n_nodes) bool. Returns (batch, n_nodes) float.
     """
-    kept = (membership[:, 1:] & membership[:, :-1]).sum(dim=-1)  # (batch, time - 1, n_nodes)
-    return (k - kept).sum(dim=1).to(torch.float32)
+    before = membership[:, :-1]
+    kept = (membership[:, 1:] & before).sum(dim=-1)  # (batch, time - 1, n_nodes)
+    return (before.sum(dim=-1) - kept).sum(dim=1).to(torch.float32)
 
 
 def top_m_mask(scores: Tensor, budget: int) -> Tensor:
@@ -113,12 +119,8 @@ class CentralityMasker(GraphScoredMasker):
 class TemporalDynamicsMasker(GraphScoredMasker):
     """Masks the slots whose neighbour sets change most from step to step."""
 
-    def __init__(self, n_slots: int, budget: int, scope: str, k: int) -> None:
-        super().__init__(n_slots, budget, scope)
-        self.k = k
-
     def scores(self, membership: Tensor) -> Tensor:
-        return temporal_dynamics_scores(membership, self.k)
+        return temporal_dynamics_scores(membership)
 
 
 class RandomMasker(SlotMasker):
@@ -148,12 +150,12 @@ class NoMasker(SlotMasker):
         return torch.zeros(batch, self.n_slots, dtype=torch.bool, device=history_graphs.neighbours.device)
 
 
-def build_masker(kind: str, n_slots: int, budget: int, scope: str, k: int) -> SlotMasker:
+def build_masker(kind: str, n_slots: int, budget: int, scope: str) -> SlotMasker:
     """The masker named by ``WagConfig.masking``."""
     if kind == "centrality":
         return CentralityMasker(n_slots, budget, scope)
     if kind == "temporal":
-        return TemporalDynamicsMasker(n_slots, budget, scope, k)
+        return TemporalDynamicsMasker(n_slots, budget, scope)
     if kind == "random":
         return RandomMasker(n_slots, budget, scope)
     if kind == "none":

@@ -110,9 +110,12 @@ class TransitionEncoder(nn.Module):
         return self.memory_gru(self.message_passing(frame, graph, self.n_memory), memory)
 
     def forward(self, frames: Sequence[Tensor], graphs: Sequence[Graph]) -> list[Tensor]:
-        """frames: T_h tensors (batch_t, n_tokens, dim), graphs: their graphs.
+        """frames: T_h tensors (batch_t, n_tokens, dim); graphs: the T_h - 1 graphs of frames[1:]
+        (H_t0 = S_t0 reads no graph, so the first frame's is never built).
         Returns the memories H_t0 .. H_t, each (batch, n_memory, dim)."""
+        if len(graphs) != len(frames) - 1:
+            raise ValueError(f"expected the graphs of frames[1:] ({len(frames) - 1}), got {len(graphs)}")
         memories = [self.initial_memory(frames[0])]
-        for frame, graph in zip(frames[1:], graphs[1:]):
+        for frame, graph in zip(frames[1:], graphs):
             memories.append(self.step(memories[-1], frame, graph))
         return memories

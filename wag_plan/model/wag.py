@@ -39,7 +39,7 @@ class WagPredictor(LatentPredictor):
         self.n_memory = c.n_slots + 1  # slots + proprio; the action token keeps no memory
         self.tokenizer = FrameTokenizer(c.n_slots, dim, c.proprio_dim, c.action_dim)
         self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges)
-        self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope, c.k_neighbours)
+        self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
         message_passing = build_message_passing(c.tgnn, dim, c.mlp_width)
         self.encoder = TransitionEncoder(message_passing, dim, self.n_memory)
@@ -78,7 +78,7 @@ class WagPredictor(LatentPredictor):
             # frame's action token is candidate block 0, so it has the candidates' batch.
             action = history_actions[:, t] if t < history_len - 1 else next_actions[:, 0]
             frames.append(self.tokenizer(history_slots[:, t], history_proprio[:, t], action))
-        memories = self.encoder(frames, [self.graph_constructor(frame) for frame in frames])
+        memories = self.encoder(frames, [self.graph_constructor(frame) for frame in frames[1:]])
         return self._future(memories[-1], next_actions, final_only)
 
     def forward(self, window: WindowBatch, shard: BatchShard = SINGLE_PROCESS) -> LossParts:
@@ -93,7 +93,7 @@ class WagPredictor(LatentPredictor):
         slot_mask = self.masker.select(history_graphs, shard)  # (batch, n_slots)
         visible = self.mask_token.apply_to_history(tokens, slot_mask)
         memories = self.encoder([visible[:, t] for t in range(history_len)],
-                                [history_graphs.at(t) for t in range(history_len)])
+                                [history_graphs.at(t) for t in range(1, history_len)])
         recovered = self.masked_state_head(torch.stack(memories[1:], dim=1)[:, :, : c.n_slots])
         loss_mask = masked_state_loss(recovered, window.slots[:, 1:history_len], slot_mask)
         pred_slots, pred_proprio = self._future(memories[-1], window.actions[:, history_len - 1:])
