@@ -234,3 +234,19 @@ def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
     with pytest.raises(ValueError, match="different config") as err:
         load_predictor(path, requested=other)
     assert "saved:" in str(err.value) and "requested:" in str(err.value)
+
+
+def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp_path: Path) -> None:
+    """A field added after a checkpoint was saved takes its default when loading; the config check
+    compares the config as loaded, so it must accept the same file (it refused it before)."""
+    cfg = WagConfig(**TINY_WAG)
+    model = build_predictor(cfg).eval()
+    saved = checkpoint_dict(model, STATS, "somehash", epoch=1, val_loss=0.5)
+    assert cfg.action_edges == WagConfig.action_edges  # the default, so dropping the field loses nothing
+    del saved["config"]["action_edges"]
+    path = tmp_path / "old.pt"
+    save_torch_atomic(path, saved)
+    assert load_predictor(path, requested=cfg).predictor.config == cfg
+    with pytest.raises(ValueError, match="different config"):
+        load_predictor(path, requested=WagConfig(**{**TINY_WAG, "action_edges": "all" if cfg.action_edges != "all"
+                                                     else "graph"}))

@@ -78,10 +78,11 @@ def load_predictor(path: str | os.PathLike, requested: PredictorConfig | dict[st
     saved = checkpoint.get("config")
     if not isinstance(saved, dict):
         raise ValueError(f"{path}: predictor checkpoint without a config")
+    config = config_from_dict(saved)
     if requested is not None:
         wanted = requested if isinstance(requested, dict) else requested.to_dict()
-        check_config_matches(path, saved, wanted)
-    config = config_from_dict(saved)
+        # Compared as loaded: a field the checkpoint predates takes its default, as it does in the model.
+        check_config_matches(path, config.to_dict(), wanted)
     if beyond_horizon is not None:
         if not isinstance(config, WagConfig):
             raise ValueError(f"{path}: beyond_horizon applies to WaG predictors only, this is {saved['predictor']!r}")

@@ -36,7 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
     p.add_argument("--slots-hash", default="auto", help="slot cache DIR/slots/HASH; auto = the single one there")
     p.add_argument("--predictor", choices=("wag", "cjepa"), default="wag")
-    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<predictor>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="run directory (default runs/<predictor>); best.pt is the epoch of the lowest val_loss, "
+                        "the training objective with its masking (the planner's unmasked rollout loss is "
+                        "val_rollout in the log; the two agree with --masking none --lambda-mask 0, reproduce's defaults)")
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--max-minutes", type=float, default=None,

@@ -5,7 +5,9 @@ and LOCAL_RANK; without them training runs in one process. Every process draws
 the same epoch permutation and the same global batches; process r takes the
 r-th contiguous slice of each, so N processes with global batch G compute
 what one process computes with batch G (DDP averages the gradients of equal
-shards, which is the gradient of the global mean loss).
+shards, which is the gradient of the global mean loss), up to float rounding,
+except where torch's global generator draws (dropout, uniform graphs): it is
+seeded per process.
 """
 
 from __future__ import annotations

@@ -4,8 +4,10 @@ Determinism: every random draw derives from the seed. The epoch's window
 order from (seed, epoch); random masks from (seed, epoch, step) over the whole
 global batch; torch's global generator (dropout, uniform graphs) is reseeded
 from (seed, epoch, rank) at the start of each epoch. So a run resumed from
-``last.pt`` (model, optimizer, epoch counter, log) continues bit for bit as if
-it had never stopped, without carrying generator states around.
+``last.pt`` (model, optimizer, epoch counter, log) after a whole epoch continues
+bit for bit as if it had never stopped, without carrying generator states
+around. An epoch cut by ``--max-minutes`` is not finished on resume: training
+goes on with the next epoch.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from tqdm import tqdm
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
 from wag_plan.model.checkpoint import PREDICTOR_KIND, build_predictor, checkpoint_dict
-from wag_plan.model.config import PredictorConfig
+from wag_plan.model.config import PredictorConfig, config_from_dict
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
@@ -185,7 +187,8 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
 
 
 def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptions, encoder_hash: str) -> None:
-    check_config_matches(path, checkpoint["config"], options.model.to_dict())
+    # As loaded: a field the checkpoint predates takes its default, as it does in the model.
+    check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
     training = checkpoint.get("training")
     if not isinstance(training, dict):
         raise ValueError(f"{path} holds no training state; resume needs a last.pt")
