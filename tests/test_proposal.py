@@ -33,6 +33,10 @@ def test_policy_shapes_and_bad_input() -> None:
     assert policy(slots, proprio, slots, proprio).shape == (3, 5, 10)
     with pytest.raises(ValueError, match=r"slots must be \(batch, 4, 128\)"):
         policy(torch.randn(3, 4, 64), proprio, slots, proprio)
+    with pytest.raises(ValueError, match=r"proprio and goal_proprio must be \(3, 4\)"):
+        policy(slots, torch.randn(3, 5), slots, torch.randn(3, 5))
+    with pytest.raises(ValueError, match=r"proprio and goal_proprio must be \(3, 4\)"):
+        policy(slots, proprio, slots, torch.randn(1, 4))
     with pytest.raises(ValueError, match="must be >= 1"):
         ProposalConfig(horizon=0)
 
@@ -265,3 +269,16 @@ def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
     torch.testing.assert_close(goal.slots, expected_goal.slots[:, 0])
     with pytest.raises(ValueError, match="needs a proposal"):
         LatentPlanningAgent(model, None, LatentCost(), protocol)
+
+
+def test_resume_refuses_a_run_trained_on_another_slot_cache(data_dir: Path, tmp_path: Path) -> None:
+    cfg = ProposalTrainConfig(epochs=2, batch_size=32, lr=3e-3)
+    train_proposal(data_dir, tmp_path / "run", dataclasses.replace(cfg, epochs=1), TINY, progress=False)
+    last = tmp_path / "run" / "last.pt"
+    checkpoint = torch.load(last, weights_only=True)
+    torch.save({**checkpoint, "encoder_hash": "another-encoder"}, last)
+    with pytest.raises(ValueError, match="trained on slot cache 'another-encoder'"):
+        train_proposal(data_dir, tmp_path / "run", cfg, TINY, resume=True, progress=False)
+    torch.save({k: v for k, v in checkpoint.items() if k != "training"}, last)  # a best.pt in last.pt's place
+    with pytest.raises(ValueError, match="holds no training state"):
+        train_proposal(data_dir, tmp_path / "run", cfg, TINY, resume=True, progress=False)

@@ -95,6 +95,9 @@ class ProposalPolicy(nn.Module):
         if tuple(slots.shape[1:]) != expected or tuple(goal_slots.shape[1:]) != expected:
             raise ValueError(f"slots must be (batch, {c.n_slots}, {c.slot_dim}), got {tuple(slots.shape)} and "
                              f"{tuple(goal_slots.shape)}")
+        if proprio.shape != (slots.shape[0], c.proprio_dim) or goal_proprio.shape != proprio.shape:
+            raise ValueError(f"proprio and goal_proprio must be ({slots.shape[0]}, {c.proprio_dim}), got "
+                             f"{tuple(proprio.shape)} and {tuple(goal_proprio.shape)}")
         flat, goal = slots.flatten(1), goal_slots.flatten(1)
         parts = [flat, goal - flat, proprio, goal_proprio - proprio]
         if c.horizon_conditioned:

@@ -116,6 +116,12 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     if resume:
         checkpoint = load_torch_checked(last_path, PROPOSAL_KIND)
         check_config_matches(last_path, checkpoint["config"], model_cfg.to_dict())
+        if not isinstance(checkpoint.get("training"), dict):
+            raise ValueError(f"{last_path} holds no training state; resume needs a last.pt")
+        # Its weights and statistics fit one slot cache; going on with another would mix the two.
+        if checkpoint.get("encoder_hash") != encoder_hash:
+            raise ValueError(f"{last_path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run "
+                             f"reads {encoder_hash!r}; pass --slots-hash to pick the run's cache or another --out")
         saved_train = {k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
         policy.load_state_dict(checkpoint["state_dict"])
