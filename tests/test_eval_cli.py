@@ -118,6 +118,11 @@ def test_bad_input_gives_clear_errors(checkpoint, tmp_path, capsys):
     code, err = run(checkpoint, "--episodes", "100000")
     assert code == 2 and "start rows" in err
 
+    code, err = run(checkpoint, "--threads", "0")
+    assert code == 2 and "threads must be >= 1" in err
+    code, err = run(checkpoint, "--elites", "0")  # refused, not replaced by the default
+    assert code == 2 and "planner budget must be positive" in err and "num_elites=0" in err
+
     with pytest.raises(SystemExit):
         main(["evaluate", "--planner", "gradient"])
 

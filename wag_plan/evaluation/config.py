@@ -140,7 +140,9 @@ def budget_from_flags(model: str, planner: str, samples: int | None, elites: int
         return None
     base = default_budget(model, planner)
     changes = {k: v for k, v in given.items() if v is not None}
-    changes["num_elites"] = elites or min(base.num_elites, changes.get("num_samples", base.num_samples))
+    # An explicit --elites 0 must reach PlannerConfig's check, not become the default.
+    changes["num_elites"] = elites if elites is not None else min(base.num_elites,
+                                                                  changes.get("num_samples", base.num_samples))
     return dataclasses.replace(base, **changes)
 
 
@@ -221,6 +223,14 @@ class RuntimeConfig:
     # are small ops; on a shared 2-core machine 2 contended threads ran them 10x slower), torch's
     # own setting on CUDA.
     threads: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("rollout_chunk", "threads"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be >= 1 (or None: auto), got {value}")
+        if self.encode_chunk < 1 or self.workers < 1:
+            raise ValueError(f"encode_chunk and workers must be >= 1, got {self.encode_chunk} and {self.workers}")
 
 
 ROLLOUT_PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")

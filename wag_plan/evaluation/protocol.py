@@ -121,7 +121,8 @@ class Agent(Protocol):
 
     def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
         """-> (n, steps, 2) relative env actions; the loop executes the first
-        ``min(horizon * frameskip, steps_left)`` of them."""
+        ``min(ProtocolConfig.steps_executed, steps_left)`` of them (all ``horizon * frameskip``
+        unless ``execute_blocks`` closes the loop)."""
         ...
 
 
@@ -138,10 +139,6 @@ class LatentState:
 
     def clone(self) -> "LatentState":
         return LatentState(self.slots.clone(), self.proprio.clone())
-
-    def repeat_each(self, k: int) -> "LatentState":
-        """(B, ...) -> (B * k, ...): each row repeated k times consecutively."""
-        return LatentState(self.slots.repeat_interleave(k, dim=0), self.proprio.repeat_interleave(k, dim=0))
 
 
 @runtime_checkable

@@ -28,8 +28,10 @@ from wag_plan.evaluation.report import format_table, overall_summary, seed_summa
 from wag_plan.evaluation.store import ResultStore, file_digest
 
 HISTORY_PADDING = ("episode start: missing history frames repeat the start frame, missing actions are the "
-                   "zero relative action (the agent stood still), z-scored by the model")
-GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the 25 recorded absolute targets "
+                   "zero relative action (the agent stood still), z-scored by the model; the repeated frames "
+                   "keep the start's proprio, velocity included, so a moving start is padded with a history "
+                   "no still agent would give")
+GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the goal_offset (25) recorded absolute targets "
                "(action_abs, the values the collector executed) replayed in an absolute-mode env; goal image "
                "rendered from it at the dataset's render settings, goal proprio from its state")
 
@@ -134,8 +136,10 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         start_from = None
         if opts.planner in PROPOSAL_PLANNERS:
             # The search starts from the policy of the checkpoint, which reads observations only.
-            start_from, _, digests = _latent_agent(opts, bundle, "wag", with_planner=False)
-            header.update(start="the proposal policy of the checkpoint (from observations)")
+            start_from, start_header, digests = _latent_agent(opts, bundle, "wag", with_planner=False)
+            # Kept whole (how the policy is queried, its encoder): part of the resume fingerprint.
+            header.update(start="the proposal policy of the checkpoint (from observations)",
+                          start_policy=start_header)
         agent = OracleAgent(factory, protocol, mean, std, oracle_cost, workers=opts.runtime.workers,
                             start_from=start_from)
         return agent, header, digests
@@ -215,6 +219,10 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
     out = Path(opts.out) if opts.out is not None else opts.default_out()
     store = ResultStore(out, fingerprint, resume=opts.resume)
     results, videos_done = [], opts.video is None
+    if not videos_done:
+        from wag_plan.evaluation.video import check_video_writable
+
+        check_video_writable(Path(opts.video))
     try:
         for seed in opts.seeds:
             saved = store.load_seed(seed)

@@ -54,6 +54,9 @@ class ResultStore:
             saved = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as err:
             raise ValueError(f"unreadable partial result {path}: {err}; delete it or pass --no-resume") from err
+        if not isinstance(saved, dict) or not isinstance(saved.get("result"), dict):
+            raise ValueError(f"{path} is not a seed result of wag-plan evaluate (no \"result\" entry); delete it "
+                             "or pass --no-resume")
         if saved.get("fingerprint") != self.fingerprint:
             old = saved.get("config", {})
             diff = sorted(k for k in set(old) | set(self.config) if old.get(k) != self.config.get(k))

@@ -116,9 +116,25 @@ def _prediction_at(tr: Any, t: int, frameskip: int) -> tuple[int, int] | None:
     return j, (t - tr.plan_steps[j] - 1) // frameskip
 
 
+def check_video_writable(out_dir: Path) -> None:
+    """Fail before any episode is planned, not after a whole seed, when OpenCV cannot write mp4v
+    files into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    probe = out_dir / ".codec-check.mp4"
+    writer = cv2.VideoWriter(str(probe), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (PANEL, PANEL))
+    opened = writer.isOpened()
+    writer.release()
+    probe.unlink(missing_ok=True)
+    if not opened:
+        raise ValueError(f"OpenCV cannot write mp4v videos into {out_dir}; pass another --video folder or leave "
+                         "--video out")
+
+
 def write_videos(out_dir: Path, outcome: SeedOutcome, agent: Any, protocol: ProtocolConfig, n_episodes: int,
                  render_size: int, with_target: bool = True) -> list[Path]:
-    """One mp4 (OpenCV 'mp4v') per episode for the first ``n_episodes`` of ``outcome``."""
+    """One mp4 (OpenCV 'mp4v') per episode for the first ``n_episodes`` of ``outcome``, each written
+    to a hidden partial file and renamed when complete, so a crash leaves no truncated video."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -127,9 +143,12 @@ def write_videos(out_dir: Path, outcome: SeedOutcome, agent: Any, protocol: Prot
         views = _model_views(agent, outcome, i, protocol, render_size, with_target)
         two = views is not None and "predicted_frames" in views
         path = out_dir / f"seed{ep.seed}_episode{ep.index:03d}.mp4"
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (PANEL * (2 if two else 1), PANEL))
+        partial = path.with_name(f".{path.stem}.partial.mp4")  # OpenCV picks the container by the suffix
+        writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                                 (PANEL * (2 if two else 1), PANEL))
         if not writer.isOpened():
-            raise ValueError(f"OpenCV cannot write {path} with the mp4v codec")
+            raise ValueError(f"OpenCV cannot write {partial} with the mp4v codec")
+        complete = False
         try:
             for t, pixels in enumerate(tr.pixels):
                 left = _upscale(pixels).copy()
@@ -157,7 +176,11 @@ def write_videos(out_dir: Path, outcome: SeedOutcome, agent: Any, protocol: Prot
                     panels.append(right)
                 frame = np.concatenate(panels, axis=1)
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            complete = True
         finally:
             writer.release()
+            if not complete:
+                partial.unlink(missing_ok=True)
+        partial.replace(path)
         paths.append(path)
     return paths
