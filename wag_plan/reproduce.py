@@ -57,9 +57,10 @@ class ReproduceConfig:
     val_episodes: int = 150
     episode_steps: int = 200
     encoder_kind: str = "supervised"
-    # The issue's 60 minutes: resumed from the 40-minute run to 60 in all, its decoder masks reached
-    # fg-ARI 0.910 (0.899 at 40); the lr schedule counts steps, so a fresh 60-minute run is the same.
-    encoder_minutes: float = 60.0
+    # The shipped run's 40 minutes. A fresh 60-minute run (runs/reproduce_v6) reached decoder fg-ARI
+    # 0.909 (0.899 here) but its last weights held the agent less reliably (order 0.94), and every
+    # planner did worse with it (WaG + CEM 21.3% vs 26.7%; README, Object encoder).
+    encoder_minutes: float = 40.0
     # The latest encoder weights: the best attention-mask score (the selection of earlier versions)
     # picked weights whose slots found the block within 24.4 px against the last weights' 17.0 px; the
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
