@@ -13,6 +13,7 @@ import torch
 
 from test_train_data import make_fake_dataset
 from wag_plan.cli import main
+from wag_plan.model.normalization import NormStats
 from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal, proposal_checkpoint
 from wag_plan.proposal.training import ProposalTrainConfig, train_proposal
 
@@ -282,3 +283,15 @@ def test_resume_refuses_a_run_trained_on_another_slot_cache(data_dir: Path, tmp_
     torch.save({k: v for k, v in checkpoint.items() if k != "training"}, last)  # a best.pt in last.pt's place
     with pytest.raises(ValueError, match="holds no training state"):
         train_proposal(data_dir, tmp_path / "run", cfg, TINY, resume=True, progress=False)
+
+
+def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp_path: Path) -> None:
+    """As for predictors: the config check compares the config as loaded, missing fields defaulted."""
+    assert TINY.horizon_conditioned == ProposalConfig.horizon_conditioned
+    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4, slot_mean=(0.0,) * 512, slot_std=1.0)
+    saved = proposal_checkpoint(ProposalPolicy(TINY), stats, "somehash", epoch=1, val_loss=0.5)
+    del saved["config"]["horizon_conditioned"]
+    torch.save(saved, tmp_path / "old.pt")
+    assert load_proposal(tmp_path / "old.pt", requested=TINY).policy.config == TINY
+    with pytest.raises(ValueError, match="different config"):
+        load_proposal(tmp_path / "old.pt", requested=dataclasses.replace(TINY, horizon_conditioned=True))

@@ -134,17 +134,25 @@ def proposal_checkpoint(policy: ProposalPolicy, stats: NormStats, encoder_hash: 
     return out
 
 
+def saved_proposal_config(path: str | os.PathLike, checkpoint: dict[str, Any]) -> ProposalConfig:
+    """The checkpoint's config as loaded: a field the file predates takes its default."""
+    saved = checkpoint.get("config")
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: proposal checkpoint without a config")
+    try:
+        return ProposalConfig(**saved)
+    except TypeError as err:
+        raise ValueError(f"{path}: the checkpoint does not fit a ProposalPolicy: {err}") from err
+
+
 def load_proposal(path: str | os.PathLike, device: torch.device | str = "cpu",
                   requested: ProposalConfig | None = None) -> LoadedProposal:
     """The policy in eval mode; a config other than ``requested`` is refused with both shown."""
     checkpoint = load_torch_checked(path, PROPOSAL_KIND)
-    saved = checkpoint.get("config")
-    if not isinstance(saved, dict):
-        raise ValueError(f"{path}: proposal checkpoint without a config")
+    config = saved_proposal_config(path, checkpoint)
     if requested is not None:
-        check_config_matches(path, saved, requested.to_dict())
+        check_config_matches(path, config.to_dict(), requested.to_dict())
     try:
-        config = ProposalConfig(**saved)
         policy = ProposalPolicy(config)
         policy.load_state_dict(checkpoint["state_dict"])
     except (TypeError, KeyError, RuntimeError) as err:

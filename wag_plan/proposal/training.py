@@ -21,8 +21,10 @@ from torch import nn
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic, write_json_atomic
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
-from wag_plan.proposal.policy import PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint
-from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
+from wag_plan.proposal.policy import (PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint,
+                                     saved_proposal_config)
+from wag_plan.training.data import (SplitWindows, check_resumable_checkpoint, open_slot_cache, read_dataset_meta,
+                                    resolve_slots_hash)
 from wag_plan.device import apply_threads, resolve_device
 from wag_plan.training.distributed import epoch_batches, validation_batches
 
@@ -115,13 +117,8 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     best_val, best_epoch, start_epoch = float("inf"), 0, 1
     if resume:
         checkpoint = load_torch_checked(last_path, PROPOSAL_KIND)
-        check_config_matches(last_path, checkpoint["config"], model_cfg.to_dict())
-        if not isinstance(checkpoint.get("training"), dict):
-            raise ValueError(f"{last_path} holds no training state; resume needs a last.pt")
-        # Its weights and statistics fit one slot cache; going on with another would mix the two.
-        if checkpoint.get("encoder_hash") != encoder_hash:
-            raise ValueError(f"{last_path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run "
-                             f"reads {encoder_hash!r}; pass --slots-hash to pick the run's cache or another --out")
+        check_config_matches(last_path, saved_proposal_config(last_path, checkpoint).to_dict(), model_cfg.to_dict())
+        check_resumable_checkpoint(last_path, checkpoint, encoder_hash)
         saved_train = {k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
         policy.load_state_dict(checkpoint["state_dict"])

@@ -62,6 +62,16 @@ def open_slot_cache(data_dir: Path, encoder_hash: str, n_slots: int, slot_dim: i
     return slots
 
 
+def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_hash: str) -> None:
+    """A ``last.pt`` to resume from must hold a training state and come from the slot cache this
+    run reads: its weights and normalisation fit that cache only."""
+    if not isinstance(checkpoint.get("training"), dict):
+        raise ValueError(f"{path} holds no training state; resume needs a last.pt")
+    if checkpoint.get("encoder_hash") != encoder_hash:
+        raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run reads "
+                         f"{encoder_hash!r}; pass --slots-hash to pick the run's cache or another --out")
+
+
 class SplitWindows:
     """All windows of one split, and batches of them as tensors.
 

@@ -30,7 +30,8 @@ from wag_plan.model.config import PredictorConfig, config_from_dict
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import SplitWindows, open_slot_cache, read_dataset_meta, resolve_slots_hash
+from wag_plan.training.data import (SplitWindows, check_resumable_checkpoint, open_slot_cache, read_dataset_meta,
+                                    resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -189,15 +190,10 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
 def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptions, encoder_hash: str) -> None:
     # As loaded: a field the checkpoint predates takes its default, as it does in the model.
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
-    training = checkpoint.get("training")
-    if not isinstance(training, dict):
-        raise ValueError(f"{path} holds no training state; resume needs a last.pt")
+    check_resumable_checkpoint(path, checkpoint, encoder_hash)
     # Runs saved before the schedule existed trained at constant rates.
-    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **training["train_config"]}
+    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
-    if checkpoint.get("encoder_hash") != encoder_hash:
-        raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, "
-                         f"this run reads {encoder_hash!r}")
 
 
 def train(options: TrainOptions) -> TrainSummary:
