@@ -225,10 +225,9 @@ class RuntimeConfig:
     threads: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("rollout_chunk", "threads"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"{name} must be >= 1 (or None: auto), got {value}")
+        # threads is checked where it is applied (wag_plan.device.apply_threads).
+        if self.rollout_chunk is not None and self.rollout_chunk < 1:
+            raise ValueError(f"rollout_chunk must be >= 1 (or None: auto), got {self.rollout_chunk}")
         if self.encode_chunk < 1 or self.workers < 1:
             raise ValueError(f"encode_chunk and workers must be >= 1, got {self.encode_chunk} and {self.workers}")
 

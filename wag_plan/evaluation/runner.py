@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from wag_plan.device import resolve_device
+from wag_plan.device import apply_threads, resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
                                         PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, LatentCostConfig, OracleCostConfig,
@@ -193,8 +193,7 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     threads = opts.runtime.threads
     if threads is None and resolve_device(opts.runtime.device).type == "cpu":
         threads = 1
-    if threads:
-        torch.set_num_threads(int(threads))
+    apply_threads(threads)  # None leaves torch's own; below 1 is refused
     try:
         # Built outside inference mode: the gradient planners differentiate through the model's
         # parameters, which autograd cannot do with tensors made in inference mode.
