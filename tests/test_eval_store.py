@@ -30,3 +30,25 @@ def test_a_damaged_seed_file_is_refused_with_what_to_do(tmp_path: Path, content:
     with pytest.raises(ValueError, match=message) as err:
         store.load_seed(0)
     assert "--no-resume" in str(err.value)
+
+
+def _seed_result(seed: int, device: str | None) -> dict:
+    record = {"goal_replay_deviation": 0.0, "final_pos_error_px": 10.0, "final_angle_error_rad": 0.1,
+              "start_goal_distance_px": 100.0, "outcome": "success"}
+    result = {"seed": seed, "episodes": 1, "successes": 1, "success_rate": 1.0, "trivial": 0, "plan_seconds": 2.0,
+              "episode_plans": 2, "plan_calls": 2, "wall_time_s": 3.0, "records": [record]}
+    return result if device is None else {**result, "device": device}
+
+
+def test_pooled_timings_say_when_resumed_seeds_ran_on_another_device() -> None:
+    from wag_plan.evaluation.report import format_table, overall_summary
+
+    header = {"model": "wag", "planner": "cem", "planner_budget": "300/30/30"}
+    same = overall_summary([_seed_result(0, "cpu"), _seed_result(1, "cpu")], header, 6.0)
+    assert same["timing_devices"] == ["cpu"] and "MIXED" not in format_table(same)
+    mixed = overall_summary([_seed_result(0, "cuda"), _seed_result(1, "cpu")], header, 6.0)
+    assert mixed["timing_devices"] == ["cpu", "cuda"]
+    assert [s["device"] for s in mixed["seeds"]] == ["cuda", "cpu"]
+    assert "MIXED: seeds ran on cpu, cuda" in format_table(mixed)
+    # A seed file written before devices were recorded pools without a claim either way.
+    assert overall_summary([_seed_result(0, None)], header, 3.0)["timing_devices"] == []

@@ -72,7 +72,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
                    help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
                         "on GPUs; predictions differ slightly, recorded in results.json)")
-    p.add_argument("--workers", type=int, default=2, help="processes for the oracle's simulator rollouts")
+    p.add_argument("--workers", type=int, default=RuntimeConfig.workers,
+                   help="processes for the oracle's simulator rollouts (default %(default)s)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, where the small per-problem rollouts "
                         "run fastest single-threaded on a shared machine; torch's own on CUDA)")
     p.add_argument("--no-progress", action="store_true")

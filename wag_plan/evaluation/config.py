@@ -218,7 +218,7 @@ class RuntimeConfig:
     # in cache); on CUDA 16,384 candidates per call.
     rollout_chunk: int | None = None
     encode_chunk: int = 512  # frames per encoder call
-    workers: int = 1  # processes for the oracle's simulator rollouts
+    workers: int = 2  # processes for the oracle's simulator rollouts (this machine's 2 cores)
     # torch intra-op threads while evaluating. None = auto: 1 on CPU (the per-problem rollouts
     # are small ops; on a shared 2-core machine 2 contended threads ran them 10x slower), torch's
     # own setting on CUDA.

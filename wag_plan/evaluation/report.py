@@ -91,6 +91,7 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
     n_plans = sum(s["episode_plans"] for s in seeds)
     n_calls = sum(s["plan_calls"] for s in seeds)
     deviation = [r["goal_replay_deviation"] for r in records]
+    devices = sorted({s["device"] for s in seeds if s.get("device")})
 
     def mean_of(key: str) -> float | None:
         vals = [r[key] for r in records if r[key] is not None]
@@ -110,12 +111,15 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
         "goal_replay_max_deviation": _r(max(deviation), 6) if deviation else None,
         "seconds_per_plan": plan_s / n_plans if n_plans else 0.0,
         "seconds_per_batched_plan": plan_s / n_calls if n_calls else 0.0,
+        # Seeds resumed from a run on another device: the pooled timings mix devices.
+        "timing_devices": devices,
         "plan_calls": n_calls, "episode_plans": n_plans,
         "wall_time_s": float(wall_time_s),
         "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
         "outcomes": {name: sum(r.get("outcome") == name for r in records) for name in FAILURE_CLASSES},
         "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
-                                     "plan_seconds", "episode_plans", "wall_time_s", "cost_over_iterations")
+                                     "plan_seconds", "episode_plans", "wall_time_s", "device",
+                                     "cost_over_iterations")
                    if k in s} for s in seeds],
         "records": records,
     }
@@ -139,7 +143,9 @@ def format_table(summary: dict[str, Any]) -> str:
         f"goal replay from the start snapshot: max deviation from the recorded goal "
         f"{_fmt(summary['goal_replay_max_deviation'], 4)} (px / rad)",
         f"seconds per plan: {summary['seconds_per_plan']:.3f} per episode "
-        f"({summary['seconds_per_batched_plan']:.2f} s per batched plan call)",
+        f"({summary['seconds_per_batched_plan']:.2f} s per batched plan call)"
+        + (f"; MIXED: seeds ran on {', '.join(summary['timing_devices'])} (per-seed s/plan above)"
+           if len(summary.get("timing_devices", [])) > 1 else ""),
         "outcomes: " + ", ".join(f"{name} {count}" for name, count in summary.get("outcomes", {}).items()),
         f"total wall time: {summary['wall_time_s']:.1f} s",
         one_line(summary),

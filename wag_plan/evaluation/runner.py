@@ -239,6 +239,8 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
 
                 outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step)
             result = seed_summary(seed, outcome)
+            # Per seed: a resumed run may have planned its earlier seeds on another device.
+            result["device"] = header.get("device", "cpu")
             trace = getattr(agent, "cost_trace", None)
             if trace is not None:
                 result["cost_over_iterations"] = trace.pop()
