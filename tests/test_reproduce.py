@@ -96,3 +96,56 @@ def test_a_negative_loss_weight_is_refused_before_any_stage_runs(tmp_path: Path)
     refused = _reproduce(tmp_path / "run", "--lr-final", "2")
     assert refused.returncode == 2 and "--lr-final is a fraction of the base rate, in [0, 1]" in refused.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_a_finished_stage_with_other_arguments_is_refused_and_a_copied_folder_is_not(tmp_path: Path) -> None:
+    import pytest
+
+    from wag_plan.reproduce import (ReproduceConfig, StageLog, StageSettingsChanged, check_finished_stages,
+                                    pipeline_stages, stage_settings)
+
+    out = tmp_path / "run"
+    stages = pipeline_stages(ReproduceConfig(), out)
+    log = StageLog(tmp_path / "stages.json")
+    for stage in stages:
+        log.record(stage.name, status="finished", settings=stage_settings(stage.argv, out))
+    check_finished_stages(stages, log, out)  # the same arguments: fine
+    copy = tmp_path / "copy"  # a copied run folder: its paths moved with it
+    check_finished_stages(pipeline_stages(ReproduceConfig(), copy), log, copy)
+    changed = pipeline_stages(ReproduceConfig(proposal_epochs=30), out)
+    with pytest.raises(StageSettingsChanged, match=r"stage train-proposal finished earlier with other arguments"
+                                                   r"(.|\n)*--rerun-from train-proposal"):
+        check_finished_stages(changed, log, out)
+    del log.entries["collect"]["settings"]  # entries from before settings were recorded are not checked
+    check_finished_stages(pipeline_stages(ReproduceConfig(seed=1, proposal_epochs=20), out)[:1], log, out)
+
+
+def test_rerun_from_keeps_the_dropped_records_and_moves_the_old_provenance_and_copies(tmp_path: Path) -> None:
+    from wag_plan.reproduce import ReproduceConfig, StageLog, pipeline_stages, supersede
+
+    out = tmp_path / "run"
+    stages = pipeline_stages(ReproduceConfig(), out)
+    ckpt = out / "checkpoint"
+    ckpt.mkdir(parents=True)
+    for name in ("provenance.json", "wag.pt", "proposal.pt", "encoder.pt", "episodes.npz"):
+        (ckpt / name).write_text(f"old {name}")
+    log = StageLog(out / "stages.json")
+    for name in [stage.name for stage in stages] + ["assemble"]:
+        log.record(name, status="finished", wall_s=1.0)
+    moved = supersede(stages, "train-proposal", log, out)
+    assert set(json.loads((moved / "stages.json").read_text())) >= {"train-proposal", "evaluate", "assemble"}
+    assert "train" not in json.loads((moved / "stages.json").read_text())
+    assert (moved / "checkpoint" / "provenance.json").read_text() == "old provenance.json"
+    assert (moved / "checkpoint" / "proposal.pt").is_file() and not (ckpt / "wag.pt").exists()
+    assert not (ckpt / "provenance.json").exists()
+
+
+def test_counts_below_one_are_refused_up_front() -> None:
+    import pytest
+
+    from wag_plan.reproduce import ReproduceConfig
+
+    with pytest.raises(ValueError, match=r"must be >= 1: --proposal-width 0, --eval-samples 0"):
+        ReproduceConfig(proposal_width=0, eval_samples=0)
+    with pytest.raises(ValueError, match="--encoder-minutes and --predictor-minutes must be > 0"):
+        ReproduceConfig(encoder_minutes=0)

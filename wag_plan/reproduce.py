@@ -20,11 +20,14 @@ only hides a slot in training that planning never hides) and a cosine
 learning-rate schedule that ends within the time cap.
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
-its command line and wall time). Rerunning the same command skips finished
-stages and restarts an interrupted one with its own ``--resume``.
-``--rerun-from STAGE`` runs STAGE and every later one again (after a change to
-their flags): their records are dropped and their outputs moved, not deleted,
-to ``OUT/superseded/<time>/``.
+its command line, every call's commit and whether the checkout was modified,
+and wall time). Rerunning the same command skips finished stages and restarts
+an interrupted one with its own ``--resume``; a finished stage whose arguments
+differ from the ones asked for now is refused, naming it. ``--rerun-from STAGE``
+runs STAGE and every later one again (after a change to their flags): their
+records, their outputs and the checkpoint's old provenance (and its assembled
+copies, when the assembly comes after STAGE) are moved, not deleted, to
+``OUT/superseded/<time>/``.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ from wag_plan.model.config import MASKING_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
+# What assemble_checkpoint copies into OUT/checkpoint (either predictor's file name).
+ASSEMBLED_FILES: tuple[str, ...] = ("encoder.pt", "wag.pt", "cjepa.pt", "proposal.pt")
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,21 @@ class ReproduceConfig:
                              f"{self.trust_region_weight}")
         if not 0.0 <= self.lr_final <= 1.0:  # the range TrainConfig accepts
             raise ValueError(f"--lr-final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
+        counts = {"--workers": self.workers, "--episodes": self.episodes, "--val-episodes": self.val_episodes,
+                  "--episode-steps": self.episode_steps, "--predictor-epochs": self.predictor_epochs,
+                  "--predictor-batch-size": self.predictor_batch_size, "--pred-len": self.pred_len,
+                  "--proposal-epochs": self.proposal_epochs, "--proposal-width": self.proposal_width,
+                  "--proposal-hidden-layers": self.proposal_hidden_layers, "--eval-episodes": self.eval_episodes,
+                  "--eval-samples": 1 if self.eval_samples is None else self.eval_samples,
+                  "--eval-iterations": 1 if self.eval_iterations is None else self.eval_iterations}
+        small = {flag: value for flag, value in counts.items() if value < 1}
+        if small:
+            raise ValueError(f"these must be >= 1: {', '.join(f'{k} {v}' for k, v in small.items())}")
+        if self.encoder_minutes <= 0 or self.predictor_minutes <= 0:
+            raise ValueError(f"--encoder-minutes and --predictor-minutes must be > 0, got {self.encoder_minutes} "
+                             f"and {self.predictor_minutes}")
+        if not self.eval_seeds:
+            raise ValueError("--eval-seeds: give at least one seed")
 
 
 class StageFailed(RuntimeError):
@@ -114,6 +134,20 @@ class StageFailed(RuntimeError):
 
 class UnknownStage(ValueError):
     """``--rerun-from`` named no stage of the pipeline."""
+
+
+class StageSettingsChanged(ValueError):
+    """A finished stage ran with other arguments than the ones asked for now."""
+
+
+OUT_TOKEN = "<OUT>"
+
+
+def stage_settings(argv: list[str], out: Path) -> list[str]:
+    """A stage's arguments with the run folder written as ``<OUT>``, so that a copy of a run
+    folder still matches the arguments its stages ran with."""
+    root = str(out)
+    return [OUT_TOKEN + a[len(root):] if a == root or a.startswith(root + "/") else a for a in argv]
 
 
 @dataclass(frozen=True)
@@ -228,13 +262,19 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
     ]
 
 
-def _run_stage(stage: Stage, log: StageLog) -> None:
+def _run_stage(stage: Stage, log: StageLog, out: Path) -> None:
     argv = list(stage.argv)
     if log.status(stage.name) == "started" and stage.resume_flag and stage.resume_marker is not None \
             and stage.resume_marker.exists():
         argv.append(stage.resume_flag)
-    # Each stage keeps the commit it ran at: a resumed pipeline may span several.
-    log.record(stage.name, status="started", argv=["wag-plan", *argv], git_commit=_git_commit())
+    # Every call of the stage is kept (a resumed stage may span several commits); the entry's own
+    # argv, git_commit and wall_s are the last call's, the one that finished it.
+    commit, dirty = _git_commit(), _git_dirty()
+    attempts = [*log.entries.get(stage.name, {}).get("attempts", []),
+                {"argv": ["wag-plan", *argv], "git_commit": commit, "git_dirty": dirty,
+                 "started": time.strftime("%Y-%m-%dT%H:%M:%S")}]
+    log.record(stage.name, status="started", argv=["wag-plan", *argv], settings=stage_settings(stage.argv, out),
+               git_commit=commit, git_dirty=dirty, attempts=attempts)
     print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
     start = time.time()
     # A subprocess per stage: each command owns its process (threads, progress bars, memory).
@@ -242,7 +282,26 @@ def _run_stage(stage: Stage, log: StageLog) -> None:
     if result.returncode != 0:
         raise StageFailed(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
                            "with the same arguments to resume")
-    log.record(stage.name, status="finished", wall_s=round(time.time() - start, 1))
+    attempts[-1]["wall_s"] = round(time.time() - start, 1)
+    log.record(stage.name, status="finished", wall_s=attempts[-1]["wall_s"], attempts=attempts)
+
+
+def check_finished_stages(stages: list[Stage], log: StageLog, out: Path) -> None:
+    """Refuse to reuse a finished stage that ran with other arguments than the ones asked for now
+    (provenance would record the new ones beside outputs of the old). Entries written before
+    stages recorded their settings are not checked."""
+    for stage in stages:
+        entry = log.entries.get(stage.name, {})
+        if entry.get("status") != "finished" or "settings" not in entry:
+            continue
+        wanted = stage_settings(stage.argv, out)
+        if entry["settings"] != wanted:
+            ran = " ".join(entry["settings"])
+            raise StageSettingsChanged(
+                f"stage {stage.name} finished earlier with other arguments:\n  ran:     {ran}\n"
+                f"  now:     {' '.join(wanted)}\nrerun with the original arguments to resume, or add "
+                f"--rerun-from {stage.name} to run it and every later stage again (their outputs are moved to "
+                f"OUT/superseded/)")
 
 
 def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
@@ -266,6 +325,17 @@ def _git_commit() -> str:
                               cwd=Path(__file__).parent).stdout.strip()
     except OSError:
         return ""
+
+
+def _git_dirty() -> bool | None:
+    """Whether tracked files differ from HEAD (the code that ran is then not the commit's);
+    None outside a git checkout."""
+    try:
+        done = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent)
+    except OSError:
+        return None
+    return bool(done.stdout.strip()) if done.returncode == 0 else None
 
 
 def _versions() -> dict[str, str]:
@@ -324,21 +394,42 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
         raise UnknownStage(f"--rerun-from: unknown stage {first!r}; the stages are {names}")
     index = names.index(first)
     target = out / "superseded" / time.strftime("%Y%m%d-%H%M%S")
+
+    def move(path: Path) -> None:
+        if path.exists():
+            destination = target / path.relative_to(out)
+            destination.parent.mkdir(parents=True, exist_ok=True)
+            path.rename(destination)
+
+    forgotten = [stage.name for stage in stages[index:]]
+    if index <= names.index("evaluate"):  # the checkpoint is assembled just before "evaluate"
+        forgotten.append("assemble")
+    dropped = {name: log.entries[name] for name in forgotten if name in log.entries}
+    if dropped:
+        write_json_atomic(target / STAGES_FILE, dropped)  # the records of what is moved, kept with it
+    ckpt = _paths(out)["checkpoint"]
+    # The provenance describes the old stages, and the assembled copies are the old outputs:
+    # neither may stay in OUT/checkpoint looking current while the stages run again.
+    move(ckpt / "provenance.json")
+    if "assemble" in forgotten:
+        for name in ASSEMBLED_FILES:
+            move(ckpt / name)
     for stage in stages[index:]:
         for path in stage.outputs:
-            if path.exists():
-                destination = target / path.relative_to(out)
-                destination.parent.mkdir(parents=True, exist_ok=True)
-                path.rename(destination)
-        log.forget(stage.name)
-    if index <= names.index("evaluate"):  # the checkpoint is assembled just before "evaluate"
-        log.forget("assemble")
+            move(path)
+    for name in forgotten:
+        log.forget(name)
     return target
 
 
 def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | None = None) -> Path:
     log = StageLog(out / STAGES_FILE)
     stages = pipeline_stages(cfg, out)
+    names = [stage.name for stage in stages]
+    if rerun_from is not None and rerun_from not in names:
+        raise UnknownStage(f"--rerun-from: unknown stage {rerun_from!r}; the stages are {names}")
+    # Before anything moves: the stages that are kept must have run with today's arguments.
+    check_finished_stages(stages if rerun_from is None else stages[:names.index(rerun_from)], log, out)
     if rerun_from is not None:  # before OUT is created: an unknown stage leaves nothing behind
         moved = supersede(stages, rerun_from, log, out)
         print(f"[reproduce] rerunning from {rerun_from}; earlier outputs of those stages in {moved}", flush=True)
@@ -350,7 +441,7 @@ def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | N
         if log.status(stage.name) == "finished":
             print(f"[reproduce] {stage.name}: done earlier, skipped", flush=True)
             continue
-        _run_stage(stage, log)
+        _run_stage(stage, log, out)
     path = write_provenance(cfg, out, log, command)
     total = sum(e.get("wall_s", 0.0) for e in log.entries.values())
     results = _read_json(_paths(out)["eval"] / "results.json") or {}
@@ -416,7 +507,7 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     try:
         run(cfg, args.out, ["wag-plan", *sys.argv[1:]], args.rerun_from)
-    except UnknownStage as err:
+    except (UnknownStage, StageSettingsChanged) as err:
         print(f"wag-plan reproduce: {err}", file=sys.stderr)
         return 2
     except StageFailed as err:
