@@ -82,6 +82,33 @@ def test_interrupted_collect_resumes_bit_for_bit(tmp_path: Path, reference: Path
         collect(TINY, out, workers=1, progress=False)
 
 
+def test_a_collect_killed_after_its_meta_is_finished_by_resume(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    meta = collect(TINY, out, workers=1, progress=False)
+    (out / ".partial").mkdir()  # what a kill between meta.json and the chunks' removal leaves
+    assert PushTDataset(out).meta == meta  # meta.json is the completion marker
+    assert collect(TINY, out, workers=1, resume=True, progress=False) == meta
+    assert not (out / ".partial").exists()
+
+
+def test_a_resume_under_other_code_versions_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    assert collect(TINY, out, workers=1, progress=False, max_chunks=1) is None
+    config = out / ".partial" / "config.json"
+    saved = json.loads(config.read_text())
+    assert set(saved["made_by"]) == {"wag_plan", "pymunk", "reference_exact"}
+    config.write_text(json.dumps({**saved, "made_by": {**saved["made_by"], "pymunk": "6.0.0"}}))
+    with pytest.raises(ValueError, match="other settings or code"):
+        collect(TINY, out, workers=1, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("field, value", [("render_size", 4), ("seed", -1), ("goal_zone_prob", 1.5)])
+def test_bad_settings_are_refused_before_anything_is_written(tmp_path: Path, field: str, value: float) -> None:
+    with pytest.raises(ValueError, match="render_size >= 8 px, seed >= 0 and goal_zone_prob in"):
+        collect(CollectConfig(**{**TINY.__dict__, field: value}), tmp_path / "ds", workers=1, progress=False)
+    assert not (tmp_path / "ds").exists()
+
+
 def test_cli_collect_stats_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
     assert main(["collect", "--out", str(out), "--episodes", "2", "--val-episodes", "1", "--episode-steps", "30",
@@ -96,3 +123,10 @@ def test_cli_collect_stats_and_errors(tmp_path: Path, capsys: pytest.CaptureFixt
     assert stats["episodes"] == 3 and stats["steps"] == 90
     assert main(["data-stats", str(tmp_path / "missing")]) == 2
     assert "dataset directory not found" in capsys.readouterr().err
+    short = tmp_path / "short"  # episodes shorter than the 25-step goal offset: no goal statistics
+    assert main(["collect", "--out", str(short), "--episodes", "1", "--val-episodes", "0", "--episode-steps", "3",
+                 "--render-size", "16", "--workers", "1", "--no-progress"]) == 0
+    assert main(["data-stats", str(short)]) == 0
+    assert "no goal statistics" in capsys.readouterr().out
+    assert main(["expert-eval", "--episodes", "0"]) == 2
+    assert "episodes >= 1" in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """Crash-safe file writes and checked checkpoint loads.
 
-Every file the pipeline produces is written to a temporary sibling and then
-renamed over the target, so an interrupted job leaves either the old file or
+Every file the pipeline produces is written to a temporary sibling, flushed to
+disk, and then renamed over the target (the folder flushed after), so an
+interrupted job, or a machine that loses power, leaves either the old file or
 the new one, never a half-written one.
 """
 
@@ -14,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 
 def _umask() -> int:
@@ -33,13 +33,33 @@ def _temp_sibling(path: Path) -> Path:
     return Path(tmp)
 
 
+def _commit(tmp: Path, path: Path) -> None:
+    """Flush ``tmp`` to disk, rename it over ``path``, then flush the folder's entry for it."""
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    try:
+        folder = os.open(path.parent, os.O_RDONLY)
+    except OSError:  # a platform that cannot open folders (Windows): the rename is still atomic
+        return
+    try:
+        os.fsync(folder)
+    except OSError:
+        pass
+    finally:
+        os.close(folder)
+
+
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     path = Path(path)
     tmp = _temp_sibling(path)
     try:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-        os.replace(tmp, path)
+        _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -51,7 +71,7 @@ def save_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
     try:
         with open(tmp, "wb") as f:
             np.save(f, array)
-        os.replace(tmp, path)
+        _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -62,7 +82,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     tmp = _temp_sibling(path)
     try:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
+        _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -74,7 +94,7 @@ def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], comp
     try:
         with open(tmp, "wb") as f:
             (np.savez_compressed if compressed else np.savez)(f, **arrays)
-        os.replace(tmp, path)
+        _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -82,11 +102,13 @@ def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], comp
 def save_torch_atomic(path: str | os.PathLike, obj: dict[str, Any]) -> None:
     """``torch.save`` to a temp file, then rename. ``obj`` must hold only tensors,
     plain Python containers, strings and numbers so it loads with ``weights_only``."""
+    import torch  # here, not at the top: dataset workers write files without loading torch
+
     path = Path(path)
     tmp = _temp_sibling(path)
     try:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
+        _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -98,6 +120,8 @@ def load_torch_checked(path: str | os.PathLike, kind: str) -> dict[str, Any]:
     example ``"slot_encoder"``); a missing file, an unreadable one or one of
     another kind raises a ``ValueError`` / ``FileNotFoundError`` that names it.
     """
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")

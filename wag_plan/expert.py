@@ -445,6 +445,8 @@ def evaluate_expert(config: ExpertConfig = ExpertConfig(), episodes: int = 50, s
                     max_steps: int = 300, goal_zone_prob: float = 0.5) -> ExpertEvalResult:
     """Run the expert from random env starts towards random targets; success when the block is within
     20 px and pi/9 of its target pose at any step of ``max_steps`` (the episode then ends)."""
+    if episodes < 1 or max_steps < 1:
+        raise ValueError(f"expert evaluation needs episodes >= 1 and max_steps >= 1, got {episodes} and {max_steps}")
     from envs import PushTEnv
     from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 

@@ -33,9 +33,10 @@ def _stats(args: argparse.Namespace) -> int:
         write_json_atomic(args.json, stats)
     if args.preview:
         write_preview(args.data, args.preview)
-    print(f"{args.data}: {stats['episodes']} episodes, {stats['steps']} steps, "
-          f"{stats['nontrivial_window_fraction']:.3f} of 25-step goals non-trivial, "
-          f"median goal distance {stats['goal_distance_px']:.1f} px")
+    nontrivial, distance = stats["nontrivial_window_fraction"], stats["goal_distance_px"]
+    goals = ("no episode is longer than the 25-step goal offset, so no goal statistics" if nontrivial is None else
+             f"{nontrivial:.3f} of 25-step goals non-trivial, median goal distance {distance:.1f} px")
+    print(f"{args.data}: {stats['episodes']} episodes, {stats['steps']} steps, {goals}")
     return 0
 
 

@@ -49,6 +49,11 @@ class CollectConfig:
             raise ValueError(f"collect needs episodes >= 1, val_episodes >= 0, episode_steps >= 2 and "
                              f"chunk_episodes >= 1; got {self.episodes}, {self.val_episodes}, "
                              f"{self.episode_steps}, {self.chunk_episodes}")
+        # Checked here, before .partial/config.json is written: a bad value found by the first
+        # chunk would leave a folder that neither a fresh collect nor --resume accepts.
+        if self.render_size < 8 or self.seed < 0 or not 0.0 <= self.goal_zone_prob <= 1.0:
+            raise ValueError(f"collect needs render_size >= 8 px, seed >= 0 and goal_zone_prob in [0, 1]; got "
+                             f"{self.render_size}, {self.seed}, {self.goal_zone_prob}")
 
     def to_json(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -162,6 +167,12 @@ def build_meta(render_size: int, policy: dict[str, Any], seed: int, splits: dict
     }
 
 
+def _made_by() -> dict[str, Any]:
+    import pymunk
+
+    return {"wag_plan": wag_plan.__version__, "pymunk": pymunk.version, "reference_exact": REFERENCE_EXACT}
+
+
 def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
             progress: bool = True, max_chunks: int | None = None) -> dict[str, Any] | None:
     """Collect the dataset into ``out``; returns its meta, or None when stopped after ``max_chunks`` chunks.
@@ -170,16 +181,23 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
     """
     out = Path(out)
     partial = out / PARTIAL_DIR
+    # What a resumed collect must share with the interrupted one: its settings, and the code and
+    # physics that made its chunks (pymunk releases drift; see envs).
+    settings = {**cfg.to_json(), "made_by": _made_by()}
     if (out / "meta.json").exists():
+        meta = json.loads((out / "meta.json").read_text())
+        if resume and partial.exists() and meta.get("collect") == cfg.to_json():
+            # Killed after meta.json (written last, atomically) but before the chunks were removed.
+            shutil.rmtree(partial)
+            return meta
         raise ValueError(f"{out} already holds a complete dataset; choose another --out or delete it")
-    settings = cfg.to_json()
     if partial.exists():
         if not resume:
             raise ValueError(f"{out} holds an interrupted collect; add --resume to finish it, or delete {partial}")
         saved = json.loads((partial / "config.json").read_text()) if (partial / "config.json").is_file() else None
         if saved != settings:
-            raise ValueError(f"{out} was being collected with other settings ({saved}); resume with the same "
-                             "flags, or delete the folder")
+            raise ValueError(f"{out} was being collected with other settings or code ({saved}; now {settings}); "
+                             "resume with the same flags and versions, or delete the folder")
     else:
         partial.mkdir(parents=True)
         write_json_atomic(partial / "config.json", settings)
@@ -218,7 +236,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
         splits[split] = {"episodes": total, "steps": total * cfg.episode_steps}
     policy = {"name": "push_expert", "config": settings["expert"], "goal_zone_prob": cfg.goal_zone_prob}
     meta = build_meta(cfg.render_size, policy, cfg.seed, splits, out,
-                      extra={"collect": settings, "collect_wall_s": round(time.time() - start, 1)})
+                      extra={"collect": cfg.to_json(), "collect_wall_s": round(time.time() - start, 1)})
     write_meta(out, meta)
     shutil.rmtree(partial)
     return meta

@@ -171,11 +171,13 @@ class PushTDataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"dataset directory not found: {self.root} (run `wag-plan collect --out DIR`)")
-        if (self.root / PARTIAL_DIR).exists():
-            raise ValueError(f"{self.root} is a partial dataset (an interrupted collect); finish it with "
-                             f"`wag-plan collect --out {self.root} --resume`")
         meta_path = self.root / "meta.json"
+        # meta.json is written last, atomically: with it the splits are complete, even if a killed
+        # collect left its chunk folder behind.
         if not meta_path.is_file():
+            if (self.root / PARTIAL_DIR).exists():
+                raise ValueError(f"{self.root} is a partial dataset (an interrupted collect); finish it with "
+                                 f"`wag-plan collect --out {self.root} --resume`")
             raise FileNotFoundError(f"{meta_path} is missing: {self.root} is not a complete dataset")
         try:
             self.meta: dict[str, Any] = json.loads(meta_path.read_text())
