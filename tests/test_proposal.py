@@ -51,6 +51,8 @@ def test_a_horizon_conditioned_policy_needs_its_blocks_to_goal_and_reads_them() 
         policy(slots, proprio, slots, proprio)
     with pytest.raises(ValueError, match=r"must lie in 1\.\.5"):
         policy(slots, proprio, slots, proprio, torch.tensor([1, 2, 6]))
+    with pytest.raises(ValueError, match="whole blocks"):
+        policy(slots, proprio, slots, proprio, torch.tensor([1.0, 1.7, 2.0]))  # would truncate to 1
     with pytest.raises(ValueError, match="not horizon conditioned"):
         ProposalPolicy(TINY)(slots, proprio, slots, proprio, torch.tensor([1, 2, 3]))
     one, five = (policy(slots, proprio, slots, proprio, torch.full((3,), k)) for k in (1, 5))

@@ -72,7 +72,9 @@ class ProposalConfig:
 class ProposalPolicy(nn.Module):
     """MLP over [s, g - s, p, g_p - p] (flattened; plus one-hot(blocks to the goal) when horizon
     conditioned) -> (batch, horizon, action_dim) z-scored blocks. A conditioned policy asked to
-    arrive in k blocks is trained on its first k blocks only; the rest are a continuation."""
+    arrive in k blocks is trained on its first k blocks only: blocks k + 1 .. horizon are outputs
+    no loss constrains, so a plan executed past block k (a late plan asked with ``late_blocks`` 1
+    and executed whole) runs untrained actions."""
 
     def __init__(self, config: ProposalConfig = ProposalConfig()) -> None:
         super().__init__()
@@ -105,6 +107,8 @@ class ProposalPolicy(nn.Module):
                 raise ValueError("this proposal policy is horizon conditioned: pass blocks_to_goal (batch,)")
             if blocks_to_goal.shape != (slots.shape[0],):
                 raise ValueError(f"blocks_to_goal must be ({slots.shape[0]},), got {tuple(blocks_to_goal.shape)}")
+            if blocks_to_goal.is_floating_point() or blocks_to_goal.is_complex():
+                raise ValueError(f"blocks_to_goal must be whole blocks (an integer tensor), got {blocks_to_goal.dtype}")
             if int(blocks_to_goal.min()) < 1 or int(blocks_to_goal.max()) > c.horizon:
                 raise ValueError(f"blocks_to_goal must lie in 1..{c.horizon}, got {blocks_to_goal.tolist()}")
             parts.append(nn.functional.one_hot(blocks_to_goal.long() - 1, c.horizon).to(flat.dtype))

@@ -158,9 +158,11 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
             save_torch_atomic(best_path, proposal_checkpoint(policy, stats, encoder_hash, epoch, val))
         training = {"optimizer": optimizer.state_dict(), "train_config": asdict(cfg), "history": history,
                     "best_val_loss": best_val, "best_epoch": best_epoch}
-        save_torch_atomic(last_path, proposal_checkpoint(policy, stats, encoder_hash, epoch, val, training))
+        # The log first: a crash between the two then reruns this epoch on resume, and the rerun
+        # rewrites the log; the other order could leave a finished run whose log misses its last epoch.
         write_json_atomic(out_dir / "log.json", {**header, "best_epoch": best_epoch, "best_val_loss": best_val,
                                                  "epochs": history})
+        save_torch_atomic(last_path, proposal_checkpoint(policy, stats, encoder_hash, epoch, val, training))
         if progress:
             tqdm.write(f"proposal epoch {epoch}: train {history[-1]['train_loss']:.4f} val {val:.4f} "
                        f"(zero actions {zero_val:.4f}){' best' if improved else ''}")
