@@ -42,6 +42,11 @@ class ActionBounds:
 
     def __post_init__(self) -> None:
         check_choice("bounds.mode", self.mode, ("clip", "truncate"))
+        for name in ("low", "high"):
+            value = getattr(self, name)
+            if not isinstance(value, (Tensor, int, float)) or isinstance(value, bool):
+                # A list or array: held as a tensor, the form the planners broadcast.
+                object.__setattr__(self, name, torch.as_tensor(value, dtype=torch.float64))
         low = torch.as_tensor(self.low, dtype=torch.float64)
         high = torch.as_tensor(self.high, dtype=torch.float64)
         if low.is_complex() or high.is_complex() or torch.isnan(low).any() or torch.isnan(high).any():
@@ -136,12 +141,19 @@ class ResolvedBounds:
         flip = 1.0 - 2.0 * ((a + b) > 0).double()  # -1 where the interval lies above the mean
         lower = torch.where(flip < 0, -b, a)
         upper = torch.where(flip < 0, -a, b)
-        cdf_lower = torch.special.ndtr(lower)
-        span = torch.special.ndtr(upper) - cdf_lower
+        # Phi(x) = erfc(-x / sqrt 2) / 2 keeps its relative precision deep in the lower tail
+        # (torch's ndtr returns 0 below about -8.5 in float64; erfc is good to about -37).
+        cdf_lower = _lower_tail_cdf(lower)
+        span = _lower_tail_cdf(upper) - cdf_lower
         # On the big tensors use erfc/erfinv: torch's ndtr/ndtri are several times slower on CPU.
         unit = 0.5 * torch.erfc(noise.mul_(flip.to(noise.dtype)) * -_INV_SQRT2)
         cdf = (unit.double() * span).add_(cdf_lower)
-        standard = torch.erfinv(cdf.mul_(2.0).sub_(1.0)).mul_(flip * _SQRT2)
+        standard = torch.erfinv(cdf * 2.0 - 1.0).mul_(_SQRT2)
+        # Below about 1e-16, 2 cdf - 1 rounds to -1 and erfinv loses every digit: ndtri there.
+        tail = cdf < 1e-8
+        if bool(tail.any()):
+            standard[tail] = torch.special.ndtri(cdf[tail])
+        standard.mul_(flip)
         samples = torch.addcmul(mean, sigma, standard.to(mean.dtype))
         degenerate = ~(span > 0)
         if bool(degenerate.any()):
@@ -156,6 +168,11 @@ class ResolvedBounds:
         """Map ``unit (P, N, H, A)`` in [0, 1) uniformly onto the box; needs finite bounds."""
         low, high = _per_sample(self.low), _per_sample(self.high)
         return torch.clamp(unit.mul_(high - low).add_(low), low, high)
+
+
+def _lower_tail_cdf(x: Tensor) -> Tensor:
+    """The standard normal CDF, precise in its lower tail. x: float64, any shape."""
+    return 0.5 * torch.erfc(x * -_INV_SQRT2)
 
 
 def resolve_bounds(bounds: ActionBounds | None, like: Tensor) -> ResolvedBounds:

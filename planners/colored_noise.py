@@ -55,8 +55,10 @@ def colored_standard_normal(
     if beta == 0.0:
         return streams.standard_normal((n_samples, horizon, action_dim), dtype)
     n_freq = horizon // 2 + 1
-    scales, time_std = _spectral_scales(horizon, beta, dtype, streams.device)
-    white = streams.standard_normal((n_samples, action_dim, n_freq, 2), dtype)
+    # The FFT in float32 at least: CPU FFTs take no half precision (CUDA's only power-of-two sizes).
+    work = torch.promote_types(dtype, torch.float32)
+    scales, time_std = _spectral_scales(horizon, beta, work, streams.device)
+    white = streams.standard_normal((n_samples, action_dim, n_freq, 2), work)
     spectrum = torch.view_as_complex(white.mul_(scales).contiguous())
     sequences = torch.fft.irfft(spectrum, n=horizon, dim=-1)  # (P, N, A, H)
-    return (sequences / time_std).transpose(-1, -2).contiguous()
+    return (sequences / time_std).transpose(-1, -2).contiguous().to(dtype)

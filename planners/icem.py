@@ -31,8 +31,8 @@ class ICEM(SeededPlanner):
                       horizon, as in the FFT construction of the paper.
     keep_fraction:    fraction of each iteration's elites re-scored in the next
                       population (``round(keep_fraction * num_elites)`` sequences).
-    population_decay: iteration t draws ``max(num_samples * decay**-t, 2 * num_elites)``
-                      fresh samples; 1.0 keeps the population constant.
+    population_decay: iteration t draws ``max(num_samples * decay**-t, min(2 * num_elites,
+                      num_samples))`` fresh samples; 1.0 keeps the population constant.
     include_mean:     "last" (paper): the mean joins the final population only.
     return_best:      True (paper): return the cheapest sequence seen.
     Other settings as in :class:`planners.CEM`; ``momentum`` defaults to the paper's 0.1.

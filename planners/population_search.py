@@ -110,7 +110,12 @@ def run_population_search(
     problem: PlanningProblem,
 ) -> Plan:
     """Run the loop and return the :class:`Plan` (see :mod:`planners.protocol`)."""
+    # With clipping the search starts inside the box: from a mean outside it every clipped sample
+    # would land on the same face and the elites' std collapse to zero. A truncated normal is
+    # defined for a mean outside the box (its mass gathers at the nearest face), so it keeps it.
     mean, std = problem.init_mean, problem.init_std
+    if bounds.mode == "clip":
+        mean = bounds.clamp(mean)
     record = SearchRecord(bounds.clamp(mean), settings.early_stopping)
     proposals = None if problem.proposals is None else bounds.clamp_samples(problem.proposals)
     carry: Tensor | None = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -72,7 +73,8 @@ def _resolve_std(init_std: Tensor | float, like: Tensor) -> Tensor:
         raise ValueError(f"init_std must be a float or a tensor, got {type(init_std).__name__}")
     if not bool((torch.isfinite(std) & (std > 0)).all()):
         raise ValueError("init_std must be finite and > 0 everywhere")
-    return std.clone()
+    # Detached: the search runs without autograd (its in-place sampling would refuse a graph).
+    return std.detach().clone()
 
 
 def _resolve_proposals(proposals: Tensor, like: Tensor) -> Tensor:
@@ -84,13 +86,15 @@ def _resolve_proposals(proposals: Tensor, like: Tensor) -> Tensor:
             "proposals must have shape (n_problems, n_proposals, horizon, action_dim) = "
             f"({n_problems}, M, {horizon}, {action_dim}), got {tuple(proposals.shape)}"
         )
-    proposals = proposals.to(device=like.device, dtype=like.dtype)
+    proposals = proposals.detach().to(device=like.device, dtype=like.dtype)  # e.g. a policy's output
     if not bool(torch.isfinite(proposals).all()):
         raise ValueError("proposals contain non-finite values")
     return proposals
 
 
-def _resolve_problem_ids(problem_ids: ProblemIds | None, n_problems: int) -> tuple[int, ...]:
+def resolve_problem_ids(problem_ids: ProblemIds | None, n_problems: int) -> tuple[int, ...]:
+    """The ids of ``n_problems`` problems (default 0..P-1): distinct ints, one per problem; each
+    picks its problem's random stream."""
     if problem_ids is None:
         return tuple(range(n_problems))
     if isinstance(problem_ids, Tensor):
@@ -103,8 +107,9 @@ def _resolve_problem_ids(problem_ids: ProblemIds | None, n_problems: int) -> tup
         ids = tuple(int(i) for i in problem_ids.tolist())
     else:
         ids = tuple(problem_ids)
-        if not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+        if not all(isinstance(i, numbers.Integral) and not isinstance(i, bool) for i in ids):
             raise ValueError(f"problem_ids must be ints, got {problem_ids!r}")
+        ids = tuple(int(i) for i in ids)  # numpy integers too
     if len(ids) != n_problems:
         raise ValueError(f"problem_ids has {len(ids)} entries for {n_problems} problems")
     if len(set(ids)) != len(ids):
@@ -133,5 +138,5 @@ def prepare_problem(
         resolved_proposals = _resolve_proposals(proposals, init_mean)
         if resolved_proposals.shape[1] == 0:
             resolved_proposals = None
-    ids = _resolve_problem_ids(problem_ids, init_mean.shape[0])
+    ids = resolve_problem_ids(problem_ids, init_mean.shape[0])
     return PlanningProblem(init_mean.detach().clone(), std, resolved_proposals, ids)

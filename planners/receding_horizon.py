@@ -8,6 +8,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from planners.problem import resolve_problem_ids
 from planners.protocol import CostFn, Plan, Planner, ProblemIds
 
 FillMode = Literal["zeros", "last"]
@@ -79,9 +80,8 @@ class RecedingHorizon:
             raise ValueError("init_mean must be a tensor of shape (n_problems, horizon, action_dim)")
         if self.execute_steps > init_mean.shape[1]:
             raise ValueError(f"execute_steps ({self.execute_steps}) exceeds the horizon ({init_mean.shape[1]})")
-        n_problems = init_mean.shape[0]
-        ids = range(n_problems) if problem_ids is None else problem_ids
-        self._ids = tuple(int(i) for i in (ids.tolist() if isinstance(ids, Tensor) else ids))
+        # Checked as the planner checks them: a float id would silently round onto another's stream.
+        self._ids = resolve_problem_ids(problem_ids, init_mean.shape[0])
         self._mean = init_mean.detach().clone()
         self._carried_elites = None
         self.last_plan = None
@@ -113,10 +113,21 @@ class RecedingHorizon:
             self._carried_elites = shift_plan(plan.elites[:, : self.reuse_elites], self.execute_steps, self.fill)
         return plan.actions[:, : self.execute_steps]
 
-    def keep(self, index: Tensor | Sequence[int]) -> None:
-        """Keep only the problems at ``index`` (e.g. unfinished envs); their ids, and so
-        their random streams, are unchanged."""
-        positions = torch.as_tensor(index, dtype=torch.long).flatten().tolist()
+    def keep(self, index: Tensor | Sequence[int] | Sequence[bool]) -> None:
+        """Keep only the problems at ``index``: positions (e.g. of the unfinished envs) or a boolean
+        mask over the current problems; their ids, and so their random streams, are unchanged."""
+        chosen = torch.as_tensor(index)
+        n_problems = len(self._ids)
+        if chosen.dtype == torch.bool:
+            if tuple(chosen.shape) != (n_problems,):
+                raise ValueError(f"a boolean keep mask needs one entry per problem ({n_problems}), "
+                                 f"got shape {tuple(chosen.shape)}")
+            chosen = chosen.nonzero().flatten()
+        elif chosen.is_floating_point() or chosen.is_complex():
+            raise ValueError(f"keep takes integer positions or a boolean mask, got dtype {chosen.dtype}")
+        positions = chosen.flatten().tolist()
+        if any(not 0 <= i < n_problems for i in positions) or len(set(positions)) != len(positions):
+            raise ValueError(f"keep positions must be distinct and in 0..{n_problems - 1}, got {positions}")
         mean = self.warm_start
         self._mean = mean[positions]
         self._ids = tuple(self._ids[i] for i in positions)

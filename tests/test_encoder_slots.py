@@ -163,3 +163,44 @@ def test_metrics_read_the_decoders_masks_and_attention_ones_are_prefixed(data):
     assert m["fg_ari"] == pytest.approx(from_decoder["fg_ari"])
     assert m["attn_fg_ari"] == pytest.approx(from_attention["fg_ari"])
     assert m["iou_block"] == pytest.approx(from_decoder["iou_block"])
+
+
+def test_resume_continues_exactly_and_refuses_other_settings(data, tmp_path):
+    cfg = TrainConfig(batch_size=8, val_every=4, val_frames=32, warmup_steps=2)
+    straight, split = tmp_path / "straight.pt", tmp_path / "split.pt"
+    train_slot_encoder(data, straight, steps=8, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="last")
+    train_slot_encoder(data, split, steps=4, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="last")
+    train_slot_encoder(data, split, steps=8, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="last",
+                       resume=True)
+    a, b = (torch.load(p, weights_only=True)["state_dict"] for p in (straight, split))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the batches and decoder cells continued, not restarted
+    with pytest.raises(ValueError, match="different config"):
+        train_slot_encoder(data, split, steps=12, cfg=TrainConfig(batch_size=16, val_every=4, val_frames=32,
+                                                                  warmup_steps=2),
+                           model_cfg=SMALL, device="cpu", progress=False, resume=True)
+
+
+def test_encode_remakes_a_cache_of_an_older_version_of_the_dataset(data, tmp_path):
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(data, copy)
+    enc = StateEncoder()
+    root = encode_dataset(copy, enc, batch_size=128, progress=False)
+    old_fp = json.loads((root / "meta.json").read_text())["dataset_fingerprint"]
+    meta = json.loads((copy / "meta.json").read_text())
+    (copy / "meta.json").write_text(json.dumps({**meta, "recollected": True}))  # same sizes, new version
+    with pytest.raises(StaleSlotCacheError, match="another version of the dataset"):
+        load_slot_cache(copy, enc.encoder_hash())
+    root = encode_dataset(copy, enc, batch_size=128, progress=False)  # remade, not refused forever
+    assert json.loads((root / "meta.json").read_text())["dataset_fingerprint"] != old_fp
+    assert load_slot_cache(copy, enc.encoder_hash())["train"].shape == (300, 4, 128)
+    # An interrupted encode of the older version: its finished split is not reused under the new one.
+    (root / "meta.json").unlink()
+    (root / "encoding.json").write_text(json.dumps({"dataset_fingerprint": old_fp}))
+    stale = np.lib.format.open_memmap(root / "train" / "slots.npy", mode="r+")
+    stale[:] = 7.0
+    del stale
+    encode_dataset(copy, enc, batch_size=128, progress=False)
+    assert float(np.abs(load_slot_cache(copy, enc.encoder_hash())["train"]).max()) < 7.0
+    assert not (root / "encoding.json").exists()

@@ -247,11 +247,15 @@ def test_per_dimension_tensor_bounds():
 
 def _truncated_normal_mean(a: float, b: float) -> float:
     pdf = lambda x: math.exp(-x * x / 2) / math.sqrt(2 * math.pi)  # noqa: E731
-    mass = 0.5 * (math.erfc(-b / math.sqrt(2)) - math.erfc(-a / math.sqrt(2)))
+    if a > 0:  # the mass from the upper tail, or it cancels to nothing in float64
+        mass = 0.5 * (math.erfc(a / math.sqrt(2)) - math.erfc(b / math.sqrt(2)))
+    else:
+        mass = 0.5 * (math.erfc(-b / math.sqrt(2)) - math.erfc(-a / math.sqrt(2)))
     return (pdf(a) - pdf(b)) / mass
 
 
-@pytest.mark.parametrize("low, high", [(0.0, 10.0), (-10.0, 0.0), (5.0, 6.0), (-1.0, 0.5)])
+@pytest.mark.parametrize("low, high", [(0.0, 10.0), (-10.0, 0.0), (5.0, 6.0), (-1.0, 0.5),
+                                       (8.0, 8.5), (9.0, 9.5), (-9.5, -9.0)])  # the far tail too
 def test_truncate_mode_samples_the_truncated_normal(low, high):
     recorder = Recorder(lambda actions: actions[..., 0, 0])
     planner = RandomShooting(num_samples=20000, bounds=ActionBounds(low, high, "truncate"), include_mean="never")
@@ -495,6 +499,39 @@ def test_receding_horizon_executes_shifts_and_warm_starts():
     # Next call starts from the shifted plan (sample 0 is the mean) with 4 shifted elites appended.
     assert torch.equal(second_first_population[:, 0], shift_plan(plan.actions, 2, fill="last"))
     assert torch.equal(second_first_population[:, -4:], shift_plan(plan.elites[:, :4], 2, fill="last"))
+
+
+def test_receding_horizon_keep_takes_a_mask_and_refuses_what_it_would_misread():
+    mpc = RecedingHorizon(small(CEM))
+    mpc.reset(torch.zeros(3, H, A), problem_ids=[5, 6, 7])
+    mpc.keep(torch.tensor([False, True, True]))  # a boolean "still running" mask
+    assert mpc.problem_ids == (6, 7) and mpc.warm_start.shape == (2, H, A)
+    with pytest.raises(ValueError, match="one entry per problem"):
+        mpc.keep(torch.tensor([True]))
+    with pytest.raises(ValueError, match="distinct and in 0..1"):
+        mpc.keep([1, 1])
+    with pytest.raises(ValueError, match="problem_ids must be ints"):
+        mpc.reset(torch.zeros(2, H, A), problem_ids=[0.2, 1.7])  # would round onto streams 0 and 1
+
+
+def test_a_start_outside_clipping_bounds_searches_from_inside_them():
+    cost = lambda actions: (actions ** 2).sum(dim=(-2, -1))  # noqa: E731
+    for cls in (CEM, ICEM):
+        plan = small(cls, iterations=10, bounds=(-1.0, 1.0), seed=0).optimize(cost, torch.full((1, 5, 2), 3.0))
+        inside = small(cls, iterations=10, bounds=(-1.0, 1.0), seed=0).optimize(cost, torch.full((1, 5, 2), 1.0))
+        assert float(plan.costs) < 0.2 and torch.equal(plan.actions, inside.actions), cls.__name__
+
+
+def test_inputs_with_gradients_half_precision_and_list_bounds_are_taken():
+    cost = quadratic(TARGET)
+    proposals = torch.zeros(P, 1, H, A, requires_grad=True)  # e.g. a policy network's output
+    small(CEM).optimize(cost, torch.zeros(P, H, A), proposals=proposals,
+                        init_std=torch.tensor(0.5, requires_grad=True))
+    plan = small(ICEM).optimize(lambda a: cost(a.float()), torch.zeros(P, H, A, dtype=torch.float16))
+    assert plan.actions.dtype == torch.float16
+    bounds = ActionBounds([-1.0, -2.0], [1.0, 2.0])  # per action dimension, as a list
+    plan = small(CEM, bounds=bounds).optimize(cost, torch.zeros(P, H, A))
+    assert bool((plan.actions[..., 1].abs() <= 2.0).all())
 
 
 def test_receding_horizon_keep_preserves_random_streams():

@@ -158,3 +158,18 @@ def test_windows_refuse_a_slot_array_of_another_length(tmp_path: Path) -> None:
     cache = open_slot_cache(root, FAKE_HASH, 4, 128)
     with pytest.raises(ValueError, match="slot cache holds 79 rows, the split 80"):
         SplitWindows(root, "train", cache["train"][:-1], n_frames=6, frameskip=5, stats=stats)
+
+
+def test_a_resume_refuses_a_last_pt_made_with_other_normalisation() -> None:
+    from wag_plan.training.data import check_resumable_checkpoint
+
+    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4)
+    checkpoint = {"training": {}, "encoder_hash": "abc", "norm_stats": stats.to_dict()}
+    check_resumable_checkpoint(Path("last.pt"), checkpoint, "abc", stats)
+    moved = NormStats(action_mean=(0.5,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4)  # e.g. the dataset was re-collected under the same encoder
+    with pytest.raises(ValueError, match="other normalisation statistics"):
+        check_resumable_checkpoint(Path("last.pt"), checkpoint, "abc", moved)
+    with pytest.raises(ValueError, match="slot cache"):
+        check_resumable_checkpoint(Path("last.pt"), checkpoint, "xyz", stats)

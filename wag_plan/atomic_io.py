@@ -87,6 +87,16 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def write_png_atomic(path: str | os.PathLike, image_bgr: np.ndarray) -> None:
+    """Encode an OpenCV (BGR or grey) image as PNG and write it atomically."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", image_bgr)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode the image for {path} (shape {image_bgr.shape})")
+    write_bytes_atomic(path, encoded.tobytes())
+
+
 def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """``np.savez`` (or ``savez_compressed``) of ``arrays`` to ``path`` atomically."""
     path = Path(path)

@@ -10,7 +10,7 @@ import numpy as np
 
 from envs import goal_errors
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance, t_polygons
-from wag_plan.atomic_io import write_bytes_atomic
+from wag_plan.atomic_io import write_png_atomic
 from wag_plan.data.format import PushTDataset
 from wag_plan.data.windows import window_starts
 
@@ -94,7 +94,4 @@ def write_preview(root: str | os.PathLike, png: str | os.PathLike, grid: int = 4
     rows = np.linspace(0, data.n_steps - 1, grid * grid).astype(np.int64)
     tiles = [_preview_tile(data, int(r), tile, goal_offset) for r in rows]
     mosaic = np.concatenate([np.concatenate(tiles[i * grid:(i + 1) * grid], axis=1) for i in range(grid)], axis=0)
-    ok, encoded = cv2.imencode(".png", cv2.cvtColor(mosaic, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError(f"could not encode the preview for {png}")
-    write_bytes_atomic(png, encoded.tobytes())
+    write_png_atomic(png, cv2.cvtColor(mosaic, cv2.COLOR_RGB2BGR))

@@ -81,7 +81,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--kind", choices=("supervised", "unsupervised", "state"), default="supervised")
     p.add_argument("--minutes", type=float,
                    help="wall-clock training budget of the run in total: with --resume, the time the saved "
-                        "state already trained counts (0 writes the state's weights without training)")
+                        "state already trained counts (0 with --resume --keep last writes the state's latest "
+                        "weights without training; with --keep best, OUT already holds the best)")
     p.add_argument("--steps", type=int, help="total number of training steps")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--val-every", type=int, help="steps between validations (default 250)")

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import torch
 
+from wag_plan.atomic_io import write_png_atomic
 from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows, random_states
 from wag_plan.encoders.protocol import ObjectEncoder
 from wag_plan.encoders.slot_attention import SlotAutoencoder
@@ -95,7 +96,4 @@ def write_png(path: str | Path, pixels: np.ndarray, recon: np.ndarray, attn_mask
         rows.append(row)
     img = np.concatenate(rows, axis=0)
     img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
-        raise ValueError(f"could not write {path}")
+    write_png_atomic(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

@@ -4,6 +4,7 @@ Layout (docs/FORMATS.md)::
 
     DIR/slots/<encoder_hash>/
       meta.json            written LAST (a cache without it is incomplete)
+      encoding.json        while unfinished: the dataset fingerprint its splits come from
       train/slots.npy      (N_train, 4, 128) float16, row-aligned with train/pixels.npy
       val/slots.npy
 
@@ -11,7 +12,8 @@ Each split is filled into ``slots.npy.partial`` with its row count checkpointed 
 ``progress.json``; an interrupted ``encode`` resumes from there, and the split is
 renamed into place only once complete. The cache records the hash of the encoder
 (config + weights) and of the dataset's meta.json: :func:`load_slot_cache` refuses a
-cache made by another encoder or from another dataset.
+cache made by another encoder or from another dataset, and ``encode`` remakes a cache
+(finished or not) made from another version of the dataset.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +39,10 @@ CACHE_FORMAT_VERSION = 1
 
 class StaleSlotCacheError(ValueError):
     """The slot cache does not belong to the requested encoder or dataset."""
+
+
+# In an unfinished cache folder: the fingerprint of the dataset its splits are being encoded from.
+PENDING_FILE = "encoding.json"
 
 
 def cache_dir(data_dir: str | Path, encoder_hash: str) -> Path:
@@ -94,8 +102,16 @@ def encode_dataset(data_dir: str | Path, encoder: ObjectEncoder, batch_size: int
     h = encoder.encoder_hash()
     root = cache_dir(data_dir, h)
     if (root / "meta.json").is_file():
-        load_slot_cache(data_dir, h)  # validates; a complete, matching cache is reused as is
-        return root
+        made_from = json.loads((root / "meta.json").read_text()).get("dataset_fingerprint")
+        if made_from == fingerprint:
+            load_slot_cache(data_dir, h)  # validates; a complete, matching cache is reused as is
+            return root
+        _discard(root, f"made from another version of the dataset (fingerprint {made_from}, now {fingerprint})")
+    pending = root / PENDING_FILE
+    if pending.is_file() and json.loads(pending.read_text()).get("dataset_fingerprint") != fingerprint:
+        _discard(root, "an interrupted encode of another version of the dataset")
+    # Recorded before the first row, so that a resumed encode knows which data its splits came from.
+    write_json_atomic(pending, {"dataset_fingerprint": fingerprint})
     rows = {}
     for split_name in SPLITS:
         split = FrameSplit(data_dir, split_name)
@@ -108,7 +124,14 @@ def encode_dataset(data_dir: str | Path, encoder: ObjectEncoder, batch_size: int
         "n_slots": encoder.n_slots, "slot_dim": encoder.slot_dim, "dtype": "float16",
         "dataset_fingerprint": fingerprint, "rows": rows,
     })
+    pending.unlink()
     return root
+
+
+def _discard(root: Path, why: str) -> None:
+    """Remove a cache of stale slots (derived data: the encoder remakes it from the dataset)."""
+    print(f"slot cache {root}: {why}; encoding again", file=sys.stderr)
+    shutil.rmtree(root)
 
 
 def load_slot_cache(data_dir: str | Path, encoder_hash: str) -> dict[str, np.ndarray]:

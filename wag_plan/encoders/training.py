@@ -29,6 +29,7 @@ from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows
 from wag_plan.encoders.losses import LossConfig, supervised_loss, unsupervised_loss
 from wag_plan.encoders.metrics import decomposition_metrics, validation_score
 from wag_plan.encoders.slot_attention import SlotAutoencoder, SlotEncoderConfig, pixels_to_tensor
+from wag_plan.encoders.slot_cache import dataset_fingerprint
 
 STATE_SUFFIX = ".state.pt"
 TRAIN_STATE_KIND = "slot_encoder_train_state"
@@ -126,16 +127,28 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     step, trained_s, cpu_s, best_score, history = 0, 0.0, 0.0, -math.inf, []
+    data_fingerprint = dataset_fingerprint(data_dir)
+    cell_gen_state: torch.Tensor | None = None
     if resume and state_path.is_file():
         st = load_torch_checked(state_path, TRAIN_STATE_KIND)
         check_config_matches(state_path, st["config"], asdict(model_cfg))
+        # States written before these were recorded are not checked against them.
+        if "train_config" in st:
+            check_config_matches(state_path, st["train_config"], asdict(cfg))
+        if st.get("data_fingerprint", data_fingerprint) != data_fingerprint:
+            raise ValueError(f"{state_path} was trained on another dataset (or another version of {data_dir}): "
+                             f"its best score was measured on other val frames; train into another --out")
         model.load_state_dict(st["state_dict"])
         opt.load_state_dict(st["optimizer"])
         step, trained_s, best_score, history = st["step"], st["trained_s"], st["best_score"], list(st["history"])
         if st.get("score_of") != SCORE_OF:  # a state from when the score read the attention masks
             best_score = -math.inf
         cpu_s = st.get("trained_cpu_s", 0.0)
-        rng = np.random.default_rng([cfg.seed, step])   # fresh but reproducible stream after a resume
+        if "rng_state" in st:  # the batch and decoder-cell streams where they stood: resume continues exactly
+            rng.bit_generator.state = st["rng_state"]
+            cell_gen_state = st["cell_gen_state"]
+        else:  # an older state: a fresh but reproducible stream
+            rng = np.random.default_rng([cfg.seed, step])
     elif resume:
         print(f"no training state at {state_path}: starting from scratch")
 
@@ -173,15 +186,19 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
                          "train_config": asdict(cfg), "data_dir": str(data_dir)}
             save_torch_atomic(out, model.checkpoint(best_info))
         save_torch_atomic(state_path, {"kind": TRAIN_STATE_KIND, "config": asdict(model_cfg),
+                                       "train_config": asdict(cfg), "data_fingerprint": data_fingerprint,
                                        "state_dict": model.state_dict(), "optimizer": opt.state_dict(),
                                        "step": step, "trained_s": now_s, "trained_cpu_s": now_cpu,
                                        "best_score": best_score, "score_of": SCORE_OF,
-                                       "history": history})
+                                       "history": history, "rng_state": rng.bit_generator.state,
+                                       "cell_gen_state": cell_gen.get_state()})
 
     model.train()
     last_val = step
     n_cells = model_cfg.decoder_grid ** 2
     cell_gen = torch.Generator().manual_seed(cfg.seed + step)
+    if cell_gen_state is not None:
+        cell_gen.set_state(cell_gen_state)
     while (target is None or step < target) and time.monotonic() < deadline:
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)

@@ -18,7 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from wag_plan.atomic_io import write_bytes_atomic
+from wag_plan.atomic_io import write_png_atomic
 
 
 class CostTrace:
@@ -79,10 +79,7 @@ def plot_costs(results: list[Path], out: Path, size: tuple[int, int] = (720, 420
         cv2.putText(image, label, (width - right - 230, top + 18 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
     cv2.putText(image, f"best cost / iteration-0 best (y up to {y_max:.2f}); x: iteration 0..{n_max - 1}",
                 (left, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    ok, png = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeError("OpenCV could not encode the plot")
-    write_bytes_atomic(out, png.tobytes())
+    write_png_atomic(out, image)
     return len(curves)
 
 

@@ -118,7 +118,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     if resume:
         checkpoint = load_torch_checked(last_path, PROPOSAL_KIND)
         check_config_matches(last_path, saved_proposal_config(last_path, checkpoint).to_dict(), model_cfg.to_dict())
-        check_resumable_checkpoint(last_path, checkpoint, encoder_hash)
+        check_resumable_checkpoint(last_path, checkpoint, encoder_hash, stats)
         saved_train = {k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
         policy.load_state_dict(checkpoint["state_dict"])

@@ -62,14 +62,19 @@ def open_slot_cache(data_dir: Path, encoder_hash: str, n_slots: int, slot_dim: i
     return slots
 
 
-def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_hash: str) -> None:
-    """A ``last.pt`` to resume from must hold a training state and come from the slot cache this
-    run reads: its weights and normalisation fit that cache only."""
+def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_hash: str,
+                               stats: NormStats) -> None:
+    """A ``last.pt`` to resume from must hold a training state and come from the slot cache and
+    the data this run reads: its weights and normalisation fit those only. ``stats``: the
+    normalisation computed now (a re-collected dataset under the same encoder changes them)."""
     if not isinstance(checkpoint.get("training"), dict):
         raise ValueError(f"{path} holds no training state; resume needs a last.pt")
     if checkpoint.get("encoder_hash") != encoder_hash:
         raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run reads "
                          f"{encoder_hash!r}; pass --slots-hash to pick the run's cache or another --out")
+    if checkpoint.get("norm_stats") != stats.to_dict():
+        raise ValueError(f"{path} was trained with other normalisation statistics than this run's data gives: the "
+                         "dataset or its slot cache changed since the run started; train into another --out")
 
 
 class SplitWindows:

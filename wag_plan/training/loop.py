@@ -130,18 +130,22 @@ def rollout_loss(model: LatentPredictor, window: WindowBatch) -> Tensor:
 @torch.no_grad()
 def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx: Distributed,
              seed: int) -> list[float]:
-    """Mean (total, mask, futu, rollout) loss over the split, masks drawn the same way every epoch;
-    rollout = ``rollout_loss``."""
+    """Mean (total, mask, futu, rollout) loss over the split, masks and random graphs drawn the
+    same way every epoch; rollout = ``rollout_loss``."""
     model.eval()
     sums = torch.zeros(5, dtype=torch.float64, device=ctx.device)
-    for index, ids in enumerate(validation_batches(len(windows), batch_size, ctx.world_size)):
-        lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
-        shard = ctx.shard(len(ids), seeded_generator(_TAG_VALIDATION, seed, index))
-        window = windows.batch(ids[lo:hi]).to(ctx.device)
-        parts = model(window, shard)
-        n = hi - lo
-        sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n, rollout_loss(model, window) * n,
-                             torch.tensor(float(n), device=ctx.device)]).to(sums)
+    # The uniform-graph ablations draw edges from torch's global generator: seeded per batch here
+    # (and restored after), so every epoch's val loss sees the same graphs, whatever trained before.
+    with torch.random.fork_rng(devices=[ctx.device] if ctx.device.type == "cuda" else []):
+        for index, ids in enumerate(validation_batches(len(windows), batch_size, ctx.world_size)):
+            torch.manual_seed(derived_seed(_TAG_VALIDATION, seed, index, ctx.rank))
+            lo, hi = shard_bounds(len(ids), ctx.rank, ctx.world_size)
+            shard = ctx.shard(len(ids), seeded_generator(_TAG_VALIDATION, seed, index))
+            window = windows.batch(ids[lo:hi]).to(ctx.device)
+            parts = model(window, shard)
+            n = hi - lo
+            sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n, rollout_loss(model, window) * n,
+                                 torch.tensor(float(n), device=ctx.device)]).to(sums)
     return _sum_losses(ctx, sums)
 
 
@@ -187,10 +191,11 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
     return _sum_losses(ctx, sums), done, cut
 
 
-def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptions, encoder_hash: str) -> None:
+def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptions, encoder_hash: str,
+                     stats: NormStats) -> None:
     # As loaded: a field the checkpoint predates takes its default, as it does in the model.
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
-    check_resumable_checkpoint(path, checkpoint, encoder_hash)
+    check_resumable_checkpoint(path, checkpoint, encoder_hash, stats)
     # Runs saved before the schedule existed trained at constant rates.
     saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
@@ -233,7 +238,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if options.resume:
         checkpoint = load_torch_checked(last_path, PREDICTOR_KIND)
-        _check_resumable(last_path, checkpoint, options, encoder_hash)
+        _check_resumable(last_path, checkpoint, options, encoder_hash, stats)
         model.load_state_dict(checkpoint["state_dict"])
         training = checkpoint["training"]
         optimizer.load_state_dict(training["optimizer"])
