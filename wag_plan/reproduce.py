@@ -44,12 +44,13 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.atomic_io import write_json_atomic
+from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
 from wag_plan.model.config import MASKING_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
-# What assemble_checkpoint copies into OUT/checkpoint (either predictor's file name).
-ASSEMBLED_FILES: tuple[str, ...] = ("encoder.pt", "wag.pt", "cjepa.pt", "proposal.pt")
+# What assemble_checkpoint copies into OUT/checkpoint, under the names the evaluator loads.
+ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
 
 
 @dataclass(frozen=True)
@@ -310,8 +311,8 @@ def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
     p = _paths(out)
     ckpt = p["checkpoint"]
     ckpt.mkdir(parents=True, exist_ok=True)
-    for src, name in ((p["encoder"], "encoder.pt"), (p["predictor_run"] / "best.pt", f"{cfg.predictor}.pt"),
-                      (p["proposal_run"] / "best.pt", "proposal.pt")):
+    for src, name in ((p["encoder"], ENCODER_FILE), (p["predictor_run"] / "best.pt", PREDICTOR_FILES[cfg.predictor]),
+                      (p["proposal_run"] / "best.pt", PROPOSAL_FILE)):
         tmp = ckpt / f".{name}.tmp"
         shutil.copyfile(src, tmp)
         tmp.replace(ckpt / name)
@@ -386,13 +387,18 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
     return path
 
 
+def stage_index(stages: list[Stage], name: str) -> int:
+    """Position of stage ``name`` (the ``--rerun-from`` argument) in the pipeline."""
+    names = [stage.name for stage in stages]
+    if name not in names:
+        raise UnknownStage(f"--rerun-from: unknown stage {name!r}; the stages are {names}")
+    return names.index(name)
+
+
 def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path:
     """Forget stage ``first`` and every later one (and the assembly, if it comes after ``first``);
     move their outputs to OUT/superseded/<time>/ so that nothing is lost. Returns that folder."""
-    names = [stage.name for stage in stages]
-    if first not in names:
-        raise UnknownStage(f"--rerun-from: unknown stage {first!r}; the stages are {names}")
-    index = names.index(first)
+    index = stage_index(stages, first)
     target = out / "superseded" / time.strftime("%Y%m%d-%H%M%S")
 
     def move(path: Path) -> None:
@@ -402,7 +408,7 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
             path.rename(destination)
 
     forgotten = [stage.name for stage in stages[index:]]
-    if index <= names.index("evaluate"):  # the checkpoint is assembled just before "evaluate"
+    if index <= stage_index(stages, "evaluate"):  # the checkpoint is assembled just before "evaluate"
         forgotten.append("assemble")
     dropped = {name: log.entries[name] for name in forgotten if name in log.entries}
     if dropped:
@@ -425,11 +431,9 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
 def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | None = None) -> Path:
     log = StageLog(out / STAGES_FILE)
     stages = pipeline_stages(cfg, out)
-    names = [stage.name for stage in stages]
-    if rerun_from is not None and rerun_from not in names:
-        raise UnknownStage(f"--rerun-from: unknown stage {rerun_from!r}; the stages are {names}")
     # Before anything moves: the stages that are kept must have run with today's arguments.
-    check_finished_stages(stages if rerun_from is None else stages[:names.index(rerun_from)], log, out)
+    kept = stages if rerun_from is None else stages[:stage_index(stages, rerun_from)]
+    check_finished_stages(kept, log, out)
     if rerun_from is not None:  # before OUT is created: an unknown stage leaves nothing behind
         moved = supersede(stages, rerun_from, log, out)
         print(f"[reproduce] rerunning from {rerun_from}; earlier outputs of those stages in {moved}", flush=True)

@@ -183,10 +183,11 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
     partial = out / PARTIAL_DIR
     # What a resumed collect must share with the interrupted one: its settings, and the code and
     # physics that made its chunks (pymunk releases drift; see envs).
-    settings = {**cfg.to_json(), "made_by": _made_by()}
+    config = cfg.to_json()
+    settings = {**config, "made_by": _made_by()}
     if (out / "meta.json").exists():
         meta = json.loads((out / "meta.json").read_text())
-        if resume and partial.exists() and meta.get("collect") == cfg.to_json():
+        if resume and partial.exists() and meta.get("collect") == config:
             # Killed after meta.json (written last, atomically) but before the chunks were removed.
             shutil.rmtree(partial)
             return meta
@@ -236,7 +237,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
         splits[split] = {"episodes": total, "steps": total * cfg.episode_steps}
     policy = {"name": "push_expert", "config": settings["expert"], "goal_zone_prob": cfg.goal_zone_prob}
     meta = build_meta(cfg.render_size, policy, cfg.seed, splits, out,
-                      extra={"collect": cfg.to_json(), "collect_wall_s": round(time.time() - start, 1)})
+                      extra={"collect": config, "collect_wall_s": round(time.time() - start, 1)})
     write_meta(out, meta)
     shutil.rmtree(partial)
     return meta
