@@ -68,6 +68,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
     p.add_argument("--video", type=Path, default=None, help="write mp4s of the first episodes of the first seed here")
     p.add_argument("--video-episodes", type=int, default=4)
+    p.add_argument("--record", type=Path, default=None,
+                   help="replay every executed episode into a dataset in this directory (one in ten to its val "
+                        "split), to train the world model on what the planner does: `wag-plan train --extra-data`")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
                    help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
@@ -86,6 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
     e.add_argument("--out", type=Path, required=True, help="e.g. checkpoints/pusht/episodes.npz")
     e.add_argument("--split", default="val")
+    e.add_argument("--window-seeds", type=int, nargs="+", default=None,
+                   help="when the split is too large to ship whole: the evaluation seeds whose start/goal windows "
+                        "are kept (default 0..9; e.g. other seeds of the train split to record plans on)")
+    e.add_argument("--window-episodes", type=int, default=50, help="episodes per seed kept (default %(default)s)")
     e.set_defaults(func=_run_export)
 
 
@@ -100,7 +107,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     opts = EvaluateOptions(
         seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,
         model=args.model, planner=args.planner, out=args.out, video=args.video,
-        video_episodes=args.video_episodes,
+        video_episodes=args.video_episodes, record=args.record,
         protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks),
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
@@ -115,6 +122,12 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 def _run_export(args: argparse.Namespace) -> int:
     from wag_plan.evaluation.episodes import export_bundle
 
-    meta = export_bundle(args.data, args.out, split=args.split)
+    from wag_plan.evaluation.episodes import WINDOW_SEEDS
+
+    if args.window_episodes < 1:
+        raise SystemExit(f"--window-episodes must be >= 1, got {args.window_episodes}")
+    seeds = tuple(args.window_seeds) if args.window_seeds else WINDOW_SEEDS
+    meta = export_bundle(args.data, args.out, split=args.split, window_seeds=seeds,
+                         window_episodes=args.window_episodes)
     print(f"wrote {args.out}: {meta['mode']} {meta['split']} split of {args.data}")
     return 0

@@ -49,6 +49,8 @@ class EvaluateOptions:
     out: Path | None = None
     video: Path | None = None
     video_episodes: int = 4
+    # Replay the executed episodes into a dataset here (`wag-plan train --extra-data`).
+    record: Path | None = None
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     planner_config: PlannerConfig | None = None
     cost: LatentCostConfig = field(default_factory=LatentCostConfig)
@@ -218,6 +220,15 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
     out = Path(opts.out) if opts.out is not None else opts.default_out()
     store = ResultStore(out, fingerprint, resume=opts.resume)
     results, videos_done = [], opts.video is None
+    if opts.record is not None:
+        from wag_plan.data.record import has_seed_episodes
+
+        if (Path(opts.record) / "meta.json").exists():
+            raise ValueError(f"--record {opts.record} already holds a dataset; choose another directory")
+        unrecorded = [s for s in opts.seeds if store.load_seed(s) is not None and not has_seed_episodes(opts.record, s)]
+        if unrecorded:
+            raise ValueError(f"seeds {unrecorded} are resumed from {out} but were run without --record {opts.record}, "
+                             "so their executed actions are gone; pass --no-resume or another --out")
     if not videos_done:
         from wag_plan.evaluation.video import check_video_writable
 
@@ -239,6 +250,8 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
 
                 outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step)
             result = seed_summary(seed, outcome)
+            if opts.record is not None:
+                _save_executed(opts.record, seed, outcome)
             # Per seed: a resumed run may have planned its earlier seeds on another device.
             result["device"] = header.get("device", "cpu")
             trace = getattr(agent, "cost_trace", None)
@@ -263,4 +276,26 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
     path = store.save_results(summary)
     log(format_table(summary))
     log(f"results: {path}")
+    if opts.record is not None:
+        _write_record(opts, header, bundle.render_size, log)
     return summary
+
+
+def _save_executed(record: Path, seed: int, outcome: Any) -> None:
+    from wag_plan.data.record import ExecutedEpisode, save_seed_episodes
+
+    save_seed_episodes(record, seed, [
+        ExecutedEpisode(ep.start_sim, np.asarray(tr.actions, np.float32).reshape(-1, 2), ep.goal_state)
+        for ep, tr in zip(outcome.episodes, outcome.traces)])
+
+
+def _write_record(opts: EvaluateOptions, header: dict[str, Any], render_size: int, log: Any) -> None:
+    from wag_plan.data.record import load_seed_episodes, record_dataset
+
+    episodes = [e for seed in opts.seeds for e in load_seed_episodes(opts.record, seed)]
+    source = {"seed": opts.seeds[0], "seeds": list(opts.seeds), "checkpoint": str(opts.checkpoint),
+              "episodes_file": header["episodes_file"], "model": opts.model, "planner": opts.planner,
+              "planner_budget": header.get("planner_budget"), "protocol": header["protocol"]}
+    meta = record_dataset(episodes, opts.record, render_size, source)
+    log(f"recorded {len(episodes)} executed episodes ({meta['splits']['train']['steps']} train + "
+        f"{meta['splits']['val']['steps']} val rows) in {opts.record}")

@@ -114,3 +114,37 @@ class SplitWindows:
         blocks = action_blocks(self.action_rel, starts, self.n_frames, self.frameskip).astype(np.float32)
         return WindowBatch(torch.from_numpy(slots), torch.from_numpy(proprio.reshape(*rows.shape, -1)),
                            torch.from_numpy(self.stats.normalize_actions(blocks)))
+
+
+class MixedWindows:
+    """The windows of several splits as one sequence, each source repeated a whole number of
+    times (so that a small set, such as the planner's own recorded episodes, weighs more per epoch).
+
+    sources: (windows, repeats) pairs; window i of the mix is read from the source whose range
+    holds it, repeated copies mapping back onto the same windows.
+    """
+
+    def __init__(self, sources: list[tuple[SplitWindows, int]]) -> None:
+        if not sources or any(repeats < 1 for _, repeats in sources):
+            raise ValueError(f"give at least one source, each repeated >= 1 times; got {[r for _, r in sources]}")
+        if any(len(w) == 0 for w, _ in sources):
+            raise ValueError("a source of the mix has no windows (its episodes are shorter than a window)")
+        self.sources = sources
+        self.bounds = np.cumsum([0] + [len(w) * repeats for w, repeats in sources])
+
+    def __len__(self) -> int:
+        return int(self.bounds[-1])
+
+    def batch(self, window_ids: np.ndarray) -> WindowBatch:
+        """window_ids: (B,) indices into the mix -> a WindowBatch in the same order."""
+        ids = np.asarray(window_ids, dtype=np.int64)
+        which = np.searchsorted(self.bounds, ids, side="right") - 1
+        parts, order = [], []
+        for k, (windows, _) in enumerate(self.sources):
+            picked = np.flatnonzero(which == k)
+            if len(picked):
+                parts.append(windows.batch((ids[picked] - self.bounds[k]) % len(windows)))
+                order.append(picked)
+        inverse = torch.from_numpy(np.argsort(np.concatenate(order), kind="stable"))
+        return WindowBatch(*(torch.cat([getattr(p, name) for p in parts])[inverse]
+                             for name in ("slots", "proprio", "actions")))

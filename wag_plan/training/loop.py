@@ -30,8 +30,8 @@ from wag_plan.model.config import PredictorConfig, config_from_dict
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import (SplitWindows, check_resumable_checkpoint, open_slot_cache, read_dataset_meta,
-                                    resolve_slots_hash)
+from wag_plan.training.data import (MixedWindows, SplitWindows, check_resumable_checkpoint, open_slot_cache,
+                                    read_dataset_meta, resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -60,6 +60,18 @@ class TrainOptions:
     resume: bool = False
     max_minutes: float | None = None
     progress: bool = True
+    # Windows of a second dataset (the planner's recorded episodes, `evaluate --record`) added to
+    # every epoch, ``extra_repeat`` times each; its val split is reported, not selected on.
+    extra_data: Path | None = None
+    extra_repeat: int = 1
+    # Start from these predictor weights (fine-tuning) instead of a fresh initialisation.
+    init_from: Path | None = None
+
+    def sources(self) -> dict[str, Any]:
+        """What a resumed run must share with the one it continues, beyond the configs."""
+        return {"extra_data": None if self.extra_data is None else str(self.extra_data),
+                "extra_repeat": self.extra_repeat if self.extra_data is not None else None,
+                "init_from": None if self.init_from is None else str(self.init_from)}
 
 
 @dataclass(frozen=True)
@@ -157,8 +169,8 @@ def set_learning_rates(optimizer: torch.optim.Optimizer, cfg: TrainConfig, facto
 
 
 def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.optim.Optimizer,
-                 windows: SplitWindows, cfg: TrainConfig, epoch: int, ctx: Distributed, budget: _Budget,
-                 progress: bool) -> tuple[list[float], int, bool]:
+                 windows: SplitWindows | MixedWindows, cfg: TrainConfig, epoch: int, ctx: Distributed,
+                 budget: _Budget, progress: bool) -> tuple[list[float], int, bool]:
     """One pass over the epoch's batches. Returns mean losses, batches done, whether cut short."""
     model.train()
     torch.manual_seed(derived_seed(_TAG_TORCH, cfg.seed, epoch, ctx.rank))
@@ -199,6 +211,39 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     # Runs saved before the schedule existed trained at constant rates.
     saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
+    # Runs saved before these options existed had none of them.
+    sources = checkpoint["training"].get("sources", {"extra_data": None, "extra_repeat": None, "init_from": None})
+    check_config_matches(path, sources, options.sources())
+
+
+def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: str, stats: NormStats) -> None:
+    """Load ``options.init_from``'s weights, refused unless they were trained for this model on these slots."""
+    path = options.init_from
+    checkpoint = load_torch_checked(path, PREDICTOR_KIND)
+    check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
+    if checkpoint.get("encoder_hash") != encoder_hash:
+        raise ValueError(f"--init-from {path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run "
+                         f"reads {encoder_hash!r}: its weights fit another encoder's slots")
+    if checkpoint.get("norm_stats") != stats.to_dict():
+        raise ValueError(f"--init-from {path} was trained with other normalisation statistics than --data gives; "
+                         "fine-tune it on the dataset it was trained on")
+    model.load_state_dict(checkpoint["state_dict"])
+
+
+def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, frameskip: int, stats: NormStats,
+                   n_slots: int, slot_dim: int) -> tuple[SplitWindows, SplitWindows]:
+    """The extra dataset's train and val windows, read through the main dataset's slot encoder and
+    normalisation (the extra set is too small, and too unlike the expert's, to define them)."""
+    extra = Path(options.extra_data)
+    if options.extra_repeat < 1:
+        raise ValueError(f"--extra-repeat must be >= 1, got {options.extra_repeat}")
+    read_dataset_meta(extra)
+    if not (extra / "slots" / encoder_hash / "meta.json").is_file():
+        raise ValueError(f"--extra-data {extra} has no slot cache {encoder_hash} (the encoder of --data's); run "
+                         f"`wag-plan encode --data {extra} --checkpoint ENCODER` with the same encoder")
+    slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
+    return (SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
+            SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats))
 
 
 def train(options: TrainOptions) -> TrainSummary:
@@ -229,9 +274,21 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     if len(val_windows) < ctx.world_size:
         raise ValueError(f"the val split has {len(val_windows)} windows of {n_frames} frames; need >= "
                          f"{ctx.world_size}")
+    extra_val: SplitWindows | None = None
+    epoch_windows: SplitWindows | MixedWindows = train_windows
+    if options.extra_data is not None:
+        extra_train, extra_val = _extra_windows(options, encoder_hash, n_frames, model_cfg.frameskip, stats,
+                                                model_cfg.n_slots, model_cfg.slot_dim)
+        epoch_windows = MixedWindows([(train_windows, 1), (extra_train, options.extra_repeat)])
+        if len(extra_val) < ctx.world_size:
+            raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
+                             f"{ctx.world_size}")
 
     torch.manual_seed(cfg.seed)  # same initial weights in every process
-    model = build_predictor(model_cfg).to(ctx.device)
+    model = build_predictor(model_cfg)
+    if options.init_from is not None and not options.resume:
+        _init_weights(model, options, encoder_hash, stats)
+    model = model.to(ctx.device)
     optimizer = torch.optim.AdamW(optimizer_param_groups(model, cfg), weight_decay=cfg.weight_decay)
     history: list[dict[str, Any]] = []
     best_val, best_epoch, start_epoch = math.inf, 0, 1
@@ -258,7 +315,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     header = {"predictor_config": model_cfg.to_dict(), "train_config": cfg.to_dict(),
               "data": {"data_dir": str(options.data_dir), "encoder_hash": encoder_hash,
                        "train_windows": len(train_windows), "val_windows": len(val_windows),
-                       "world_size": ctx.world_size},
+                       "world_size": ctx.world_size, **options.sources(),
+                       "extra_windows": None if extra_val is None else len(epoch_windows) - len(train_windows)},
               "epoch_definition": "one pass over all full global batches of the train split's windows"}
     budget = _Budget(options.max_minutes, ctx, spent_s=sum(float(row["seconds"]) for row in history))
     # A resumed run whose budget earlier calls already spent trains no further.
@@ -267,15 +325,17 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     last_epoch = start_epoch - 1 if spent else cfg.epochs
     for epoch in range(start_epoch, last_epoch + 1):
         epoch_start = time.monotonic()
-        train_losses, n_batches, cut = _train_epoch(wrapped, model, optimizer, train_windows, cfg, epoch, ctx,
+        train_losses, n_batches, cut = _train_epoch(wrapped, model, optimizer, epoch_windows, cfg, epoch, ctx,
                                                     budget, options.progress)
         val_losses = evaluate(model, val_windows, cfg.batch_size, ctx, cfg.seed)
+        extra = {} if extra_val is None else \
+            {"val_extra_rollout": evaluate(model, extra_val, cfg.batch_size, ctx, cfg.seed)[3]}
         improved = val_losses[0] < best_val
         if improved:
             best_val, best_epoch = val_losses[0], epoch
         row = {"epoch": epoch, "train_loss": train_losses[0], "train_mask": train_losses[1],
                "train_futu": train_losses[2], "val_loss": val_losses[0], "val_mask": val_losses[1],
-               "val_futu": val_losses[2], "val_rollout": val_losses[3],
+               "val_futu": val_losses[2], "val_rollout": val_losses[3], **extra,
                "seconds": round(time.monotonic() - epoch_start, 3), "batches": n_batches, "partial": cut,
                "best": improved}
         history.append(row)
@@ -284,7 +344,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
             if improved:
                 save_torch_atomic(best_path, checkpoint_dict(model, stats, encoder_hash, epoch, val_losses[0]))
             training = {"optimizer": optimizer.state_dict(), "train_config": cfg.identity(), "history": history,
-                        "best_val_loss": best_val, "best_epoch": best_epoch}
+                        "best_val_loss": best_val, "best_epoch": best_epoch, "sources": options.sources()}
             save_torch_atomic(last_path, checkpoint_dict(model, stats, encoder_hash, epoch, val_losses[0],
                                                          training))
             write_logs(out_dir, history, {**header, "best_epoch": best_epoch, "best_val_loss": best_val})
