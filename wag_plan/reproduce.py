@@ -72,11 +72,12 @@ class ReproduceConfig:
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
-    # A cosine schedule over this many epochs, sized so that it ends well within the time cap on 2
-    # cores (133 s an epoch without the masking: 31 min): the run finishes at its lowest rate.
-    predictor_epochs: int = 14
+    # A cosine schedule over this many epochs: the run finishes at its lowest rate, its val loss flat
+    # over its last epochs (0.1251, 0.1257, 0.1245, 0.1247 over epochs 17-20; 14 epochs ended at 0.1355,
+    # still falling), in 44 to 54 min on 2 cores (133 to 160 s an epoch), inside the 60-minute cap.
+    predictor_epochs: int = 20
     predictor_batch_size: int = 256
-    predictor_minutes: float = 45.0
+    predictor_minutes: float = 60.0
     pred_len: int = 5
     action_edges: str = "all"
     # The paper weighs its masked-state loss 1.0. Without it (0.0) the future val loss fell from 0.117

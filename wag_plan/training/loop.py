@@ -317,7 +317,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
                        "train_windows": len(train_windows), "val_windows": len(val_windows),
                        "world_size": ctx.world_size, **options.sources(),
                        "extra_windows": None if extra_val is None else len(epoch_windows) - len(train_windows)},
-              "epoch_definition": "one pass over all full global batches of the train split's windows"}
+              "epoch_definition": "one pass over all full global batches of the train split's windows (and the "
+                                  "--extra-data train windows, each --extra-repeat times)"}
     budget = _Budget(options.max_minutes, ctx, spent_s=sum(float(row["seconds"]) for row in history))
     # A resumed run whose budget earlier calls already spent trains no further.
     spent = bool(history) and budget.exhausted()
