@@ -111,6 +111,8 @@ def test_extra_data_joins_the_epoch_and_is_reported_apart(two_datasets: tuple[Pa
     assert log["data"]["train_windows"] == n_main and log["data"]["extra_windows"] == 2 * n_extra
     assert mixed.history[0]["batches"] == (n_main + 2 * n_extra) // 32 > plain.history[0]["batches"]
     assert "val_extra_rollout" in mixed.history[0] and "val_extra_rollout" not in plain.history[0]
+    assert (tmp_path / "mixed" / "log.csv").read_text().splitlines()[0].endswith(",best,val_extra_rollout")
+    assert (tmp_path / "plain" / "log.csv").read_text().splitlines()[0].endswith(",best")
     # Resuming with other extra data is refused: the epochs so far saw these windows.
     with pytest.raises(ValueError, match="extra_repeat"):
         train(_options(main_dir, tmp_path / "mixed", extra_data=extra_dir, extra_repeat=1, resume=True))

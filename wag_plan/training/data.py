@@ -69,12 +69,21 @@ def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_h
     normalisation computed now (a re-collected dataset under the same encoder changes them)."""
     if not isinstance(checkpoint.get("training"), dict):
         raise ValueError(f"{path} holds no training state; resume needs a last.pt")
+    check_trained_on(path, checkpoint, encoder_hash, stats,
+                     other_cache="pass --slots-hash to pick the run's cache or another --out",
+                     other_stats="the dataset or its slot cache changed since the run started; train into another --out")
+
+
+def check_trained_on(path: Path, checkpoint: dict[str, Any], encoder_hash: str, stats: NormStats, *,
+                     other_cache: str, other_stats: str) -> None:
+    """Predictor weights fit the slots of one encoder and one normalisation: refuse others, saying
+    what to do (``other_cache`` / ``other_stats``)."""
     if checkpoint.get("encoder_hash") != encoder_hash:
         raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run reads "
-                         f"{encoder_hash!r}; pass --slots-hash to pick the run's cache or another --out")
+                         f"{encoder_hash!r}; {other_cache}")
     if checkpoint.get("norm_stats") != stats.to_dict():
-        raise ValueError(f"{path} was trained with other normalisation statistics than this run's data gives: the "
-                         "dataset or its slot cache changed since the run started; train into another --out")
+        raise ValueError(f"{path} was trained with other normalisation statistics than this run's data gives: "
+                         f"{other_stats}")
 
 
 class SplitWindows:

@@ -30,8 +30,8 @@ from wag_plan.model.config import PredictorConfig, config_from_dict
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import (MixedWindows, SplitWindows, check_resumable_checkpoint, open_slot_cache,
-                                    read_dataset_meta, resolve_slots_hash)
+from wag_plan.training.data import (MixedWindows, SplitWindows, check_resumable_checkpoint, check_trained_on,
+                                    open_slot_cache, read_dataset_meta, resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -221,12 +221,9 @@ def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: s
     path = options.init_from
     checkpoint = load_torch_checked(path, PREDICTOR_KIND)
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
-    if checkpoint.get("encoder_hash") != encoder_hash:
-        raise ValueError(f"--init-from {path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run "
-                         f"reads {encoder_hash!r}: its weights fit another encoder's slots")
-    if checkpoint.get("norm_stats") != stats.to_dict():
-        raise ValueError(f"--init-from {path} was trained with other normalisation statistics than --data gives; "
-                         "fine-tune it on the dataset it was trained on")
+    check_trained_on(path, checkpoint, encoder_hash, stats,
+                     other_cache="--init-from weights fit another encoder's slots",
+                     other_stats="fine-tune --init-from on the dataset it was trained on")
     model.load_state_dict(checkpoint["state_dict"])
 
 
