@@ -95,3 +95,6 @@ def test_bad_bundles_are_refused(tmp_path, bundle_path):
         load_bundle(partial)
     with pytest.raises(FileNotFoundError, match="meta.json"):
         export_bundle(tmp_path, tmp_path / "x.npz")
+    with pytest.raises(ValueError, match="window_episodes >= 1"):
+        export_bundle(tmp_path, tmp_path / "x.npz", window_episodes=0)
+    assert not (tmp_path / "x.npz").exists()

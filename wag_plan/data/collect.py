@@ -70,6 +70,19 @@ def empty_rows(n: int, render_size: int) -> dict[str, np.ndarray]:
     }
 
 
+def record_frame(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndarray, sim: np.ndarray,
+                 target: np.ndarray) -> None:
+    """Fill row ``t``'s frame columns: pixels, state, proprio, sim_state and the target pose.
+
+    obs: (7,) state observation; sim: (10,) ``env.get_state()``; target: (3,) block pose.
+    """
+    rows["pixels"][t] = env.render_state(sim)
+    rows["state"][t] = obs
+    rows["proprio"][t] = obs[[0, 1, 5, 6]]
+    rows["sim_state"][t] = sim
+    rows["target_pose"][t] = target
+
+
 def record_step(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndarray, sim: np.ndarray,
                 action: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Fill row ``t`` (the frame before the action, the action, the target pose), take the
@@ -77,13 +90,9 @@ def record_step(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndar
 
     obs: (7,) state observation; sim: (10,) ``env.get_state()``; action: (2,) float32 px target.
     """
-    rows["pixels"][t] = env.render_state(sim)
-    rows["state"][t] = obs
-    rows["proprio"][t] = obs[[0, 1, 5, 6]]
+    record_frame(rows, t, env, obs, sim, target)
     rows["action_abs"][t] = action
     rows["action_rel"][t] = (action.astype(np.float64) - sim[:2]) / 100.0
-    rows["sim_state"][t] = sim
-    rows["target_pose"][t] = target
     obs, _, _, _, info = env.step(action.astype(np.float64))
     rows["contacts"][t] = info["n_contacts"]
     return obs

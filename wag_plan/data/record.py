@@ -15,6 +15,7 @@ reads (a window's action blocks stop one row before its last frame).
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ import numpy as np
 from envs import PushTEnv
 from envs.pusht_env import RELATIVE_ACTION_SCALE
 from wag_plan.atomic_io import save_npz_atomic
-from wag_plan.data.collect import build_meta, empty_rows
+from wag_plan.data.collect import build_meta, empty_rows, record_frame
 from wag_plan.data.format import PARTIAL_DIR, write_meta, write_split
 
 
@@ -87,14 +88,10 @@ def replay_rows(episode: ExecutedEpisode, render_size: int) -> dict[str, np.ndar
     for t in range(n):
         sim = env.get_state()
         action = actions[t] if t < len(actions) else np.zeros(2, np.float32)
-        rows["pixels"][t] = env.render_state(sim)
-        rows["state"][t] = obs
-        rows["proprio"][t] = obs[[0, 1, 5, 6]]
+        record_frame(rows, t, env, obs, sim, target)
         rows["action_rel"][t] = action
         # The PD target the relative step aims at, as an absolute-mode env would be given it.
         rows["action_abs"][t] = sim[:2] + RELATIVE_ACTION_SCALE * action.astype(np.float64)
-        rows["sim_state"][t] = sim
-        rows["target_pose"][t] = target
         if t < len(actions):
             obs, _, _, _, info = env.step(action.astype(np.float64))
             rows["contacts"][t] = info["n_contacts"]
@@ -103,13 +100,18 @@ def replay_rows(episode: ExecutedEpisode, render_size: int) -> dict[str, np.ndar
     return rows
 
 
+def check_record_target(out: str | os.PathLike) -> None:
+    """Refuse a directory that already holds a finished dataset (checked before planning starts, too)."""
+    if (Path(out) / "meta.json").exists():
+        raise ValueError(f"{out} already holds a dataset; choose another --record directory or delete it")
+
+
 def record_dataset(episodes: Sequence[ExecutedEpisode], out: str | os.PathLike, render_size: int,
                    source: dict[str, Any], val_every: int = 10) -> dict[str, Any]:
     """Write ``episodes`` as a dataset in ``out``: every ``val_every``-th one (0, 10, ...) to the
     val split, the rest to train; ``source`` (what planned them) goes into meta.json. Returns the meta."""
     out = Path(out)
-    if (out / "meta.json").exists():
-        raise ValueError(f"{out} already holds a dataset; choose another --record directory or delete it")
+    check_record_target(out)
     if val_every < 2:
         raise ValueError(f"val_every must be >= 2 (one episode in val_every goes to val), got {val_every}")
     by_split: dict[str, list[ExecutedEpisode]] = {"train": [], "val": []}
@@ -128,9 +130,7 @@ def record_dataset(episodes: Sequence[ExecutedEpisode], out: str | os.PathLike, 
                       extra={"final_row_action": "zero: no action is taken from an episode's last frame, and no "
                                                  "window reads it"})
     write_meta(out, meta)
-    partial = out / PARTIAL_DIR
+    partial = out / PARTIAL_DIR  # the per-seed episodes of save_seed_episodes, now in the dataset
     if partial.is_dir():
-        import shutil
-
         shutil.rmtree(partial)
     return meta

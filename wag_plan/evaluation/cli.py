@@ -124,8 +124,6 @@ def _run_export(args: argparse.Namespace) -> int:
 
     from wag_plan.evaluation.episodes import WINDOW_SEEDS
 
-    if args.window_episodes < 1:
-        raise SystemExit(f"--window-episodes must be >= 1, got {args.window_episodes}")
     seeds = tuple(args.window_seeds) if args.window_seeds else WINDOW_SEEDS
     meta = export_bundle(args.data, args.out, split=args.split, window_seeds=seeds,
                          window_episodes=args.window_episodes)

@@ -140,6 +140,9 @@ def export_bundle(dataset_dir: str | os.PathLike, out_path: str | os.PathLike, *
     works); otherwise only the ``goal_offset + 1``-row windows of ``window_seeds``
     at ``window_episodes`` episodes each. Returns the bundle's meta.
     """
+    if window_episodes < 1 or not window_seeds:
+        raise ValueError(f"export needs window_episodes >= 1 and at least one window seed, got {window_episodes} "
+                         f"and {tuple(window_seeds)}")
     dataset_dir = Path(dataset_dir)
     meta = _dataset_meta(dataset_dir)
     split_dir = dataset_dir / split

@@ -221,10 +221,9 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
     store = ResultStore(out, fingerprint, resume=opts.resume)
     results, videos_done = [], opts.video is None
     if opts.record is not None:
-        from wag_plan.data.record import has_seed_episodes
+        from wag_plan.data.record import check_record_target, has_seed_episodes
 
-        if (Path(opts.record) / "meta.json").exists():
-            raise ValueError(f"--record {opts.record} already holds a dataset; choose another directory")
+        check_record_target(opts.record)
         unrecorded = [s for s in opts.seeds if store.load_seed(s) is not None and not has_seed_episodes(opts.record, s)]
         if unrecorded:
             raise ValueError(f"seeds {unrecorded} are resumed from {out} but were run without --record {opts.record}, "

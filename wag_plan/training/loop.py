@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -212,7 +212,7 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
-    sources = checkpoint["training"].get("sources", {"extra_data": None, "extra_repeat": None, "init_from": None})
+    sources = checkpoint["training"].get("sources", replace(options, extra_data=None, init_from=None).sources())
     check_config_matches(path, sources, options.sources())
 
 
