@@ -141,6 +141,14 @@ def test_init_from_starts_from_the_given_weights_and_refuses_another_model(two_d
                          init_from=tmp_path / "first" / "best.pt")
     with pytest.raises(ValueError, match="mlp_width"):
         train(other)
+    # The graph holds no weights: the same weights start a run on a denser graph, exactly.
+    denser = TrainOptions(data_dir=main_dir, out_dir=tmp_path / "denser", model=WagConfig(mlp_width=32, pred_len=5, k_neighbours=5),
+                          train=TrainConfig(epochs=1, batch_size=32, **frozen), device="cpu", progress=False,
+                          init_from=tmp_path / "first" / "best.pt")
+    train(denser)
+    regraphed = torch.load(tmp_path / "denser" / "last.pt", weights_only=True)
+    assert regraphed["config"]["k_neighbours"] == 5
+    assert all(torch.allclose(start[k], regraphed["state_dict"][k], atol=1e-8) for k in start)
 
 
 def test_evaluate_record_then_fine_tune_on_it(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -45,10 +45,42 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
     by_hand = ((slots[rows[:, 3:], 2] - slots[rows[:, 2:3], 2]) ** 2).mean()
     assert 0.3 * by_hand < result["tokens"]["block"]["copy_mse"] < 3 * by_hand
     assert "tokens that ignore the actions: none" in capsys.readouterr().out
+    # Which tokens each token hears: a K-NN graph gives every receiver exactly K distinct others.
+    shares = result["neighbour_shares"]
+    assert set(shares) == {"history", "future"}
+    for phase in shares.values():
+        assert set(phase) == {"background", "goal_zone", "block", "agent", "proprio"}
+        for receiver, row in phase.items():
+            assert receiver not in row and set(row) >= {"action"}
+            assert abs(sum(row.values()) - 2) < 1e-9 and all(0 <= v <= 1 for v in row.values())
 
     assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "cut.pt", True)),
                  "--data", str(root), "--windows", "20"]) == 0
     assert "ignore the actions: goal_zone, block, agent, proprio" in capsys.readouterr().out
+
+
+def test_neighbour_shares_count_the_fixed_action_edge_and_split_history_from_future() -> None:
+    from wag_plan.model.probe import neighbour_shares
+
+    torch.manual_seed(0)
+    model = build_predictor(WagConfig(slot_dim=16, mlp_width=8, proprio_head_width=8, pred_len=4,
+                                      action_edges="all", k_neighbours=1)).eval()
+    history = (torch.randn(6, 3, 4, 16), torch.randn(6, 3, 4), torch.randn(6, 2, 10))
+    future_actions = torch.randn(6, 4, 10)
+    with torch.inference_mode():
+        before = model.predict_chunk(*history, future_actions)[0]
+        shares = neighbour_shares(model, history, future_actions,
+                                  ("background", "goal_zone", "block", "agent", "proprio", "action"))
+        after = model.predict_chunk(*history, future_actions)[0]
+    for phase in shares.values():
+        for row in phase.values():
+            assert row["action"] == 1.0  # the fixed action -> every node edge
+            # plus K = 1 latent neighbour, unless that one is the action token too (counted once)
+            assert 1.0 <= sum(row.values()) <= 2.0 + 1e-9
+    # The recorder is removed again and the rollout is unchanged.
+    assert type(model.graph_constructor).__name__ == "ActionToAllGraph"
+    assert model.future_predictor.graph_constructor is model.graph_constructor
+    torch.testing.assert_close(after, before)
 
 
 def test_pose_readout_recovers_linearly_encoded_poses_and_its_errors_are_in_pixels():

@@ -29,6 +29,10 @@ BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 
+# WagConfig fields that choose how the graph is built, not what weights the model has:
+# `train --init-from` may change them (e.g. fine-tune a K = 2 predictor with K = 5).
+GRAPH_FIELDS: tuple[str, ...] = ("graph", "k_neighbours", "action_edges")
+
 # Width of the paper's MLPs. WaG's default is 128 so that one planning call
 # (300 candidates x 5 steps, ~2.7 GFLOP at 128 against ~31 at 2048) fits in
 # 30 ms on 2 CPU cores; see benchmarks/predictor.py for both widths.

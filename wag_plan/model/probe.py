@@ -19,6 +19,12 @@ last future frame it reports the median agent / block error (px), the block
 angle error (rad) and the fraction the success criterion would accept, read
 from the TRUE slots (the encoder's precision, a floor for planning), the
 predicted ones and the copied last history frame.
+
+Graph (WaG only): which tokens each token hears. For every receiving token,
+the share of (window, step) pairs in which each other token is among its
+graph neighbours, separately over the observed history and the predicted
+steps of the recorded-action rollout. The block can only learn how a push
+moves it if the agent (or proprio) reaches it through an edge.
 """
 
 from __future__ import annotations
@@ -33,6 +39,57 @@ import torch
 from wag_plan.atomic_io import write_json_atomic
 from wag_plan.device import apply_threads
 from wag_plan.encoders.protocol import SLOT_NAMES
+from wag_plan.model.graph import Graph, GraphConstructor
+
+
+class GraphRecorder:
+    """Wraps a graph constructor and keeps, per call, how often each sender is a receiver's neighbour.
+
+    ``calls``: one (n_nodes, n_nodes) array a call, entry [i, j] = the share of the batch in
+    which j is in N(i).
+    """
+
+    def __init__(self, base: GraphConstructor) -> None:
+        self.base = base
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, nodes: torch.Tensor) -> Graph:
+        graph = self.base(nodes)
+        member = graph.membership().reshape(-1, graph.n_nodes, graph.n_nodes).double()
+        self.calls.append(member.mean(0).numpy())
+        return graph
+
+
+def neighbour_shares(model: torch.nn.Module, history: tuple[torch.Tensor, ...], future_actions: torch.Tensor,
+                     token_names: tuple[str, ...]) -> dict[str, dict[str, dict[str, float]]]:
+    """``{phase: {receiver: {sender: share}}}`` over one WaG rollout's graphs; phase "history"
+    (the T_h - 1 observed steps the encoder reads) or "future" (the predicted steps).
+
+    The recorder replaces the graph constructor that the transition encoder and
+    the memory predictor share for one ``predict_chunk`` call, then is removed.
+    The history's graphs are built first, so the first T_h - 1 calls are theirs.
+    """
+    base = model.graph_constructor
+    recorder = GraphRecorder(base)
+    future_predictor = model.future_predictor
+    shares_future_graph = getattr(future_predictor, "graph_constructor", None) is base
+    model.graph_constructor = recorder
+    if shares_future_graph:
+        future_predictor.graph_constructor = recorder
+    try:
+        model.predict_chunk(*history, future_actions)
+    finally:
+        model.graph_constructor = base
+        if shares_future_graph:
+            future_predictor.graph_constructor = base
+    n_history = model.config.history_len - 1
+    n_memory = len(token_names) - 1  # the action token receives nothing
+    phases = {"history": recorder.calls[:n_history], "future": recorder.calls[n_history:]}
+    return {phase: {token_names[i]: {token_names[j]: float(np.mean([c[i, j] for c in calls]))
+                                     for j in range(len(token_names)) if j != i}
+                    for i in range(n_memory)}
+            for phase, calls in phases.items() if calls}
+
 
 @torch.inference_mode()
 def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, seed: int = 0,
@@ -86,9 +143,13 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
         "encoder": (true_slots[:, -1], true_proprio[:, -1]),
         "predicted": (recorded.slots[:, -1], recorded.proprio[:, -1]),
         "copy": (copy_slots[:, -1], copy_proprio[:, -1])}.items()}
-    return {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
-            "config": cfg.to_dict(), "tokens": tokens, "readout_frames": len(train_rows),
-            "poses_at_last_step": poses}
+    result = {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
+              "config": cfg.to_dict(), "tokens": tokens, "readout_frames": len(train_rows),
+              "poses_at_last_step": poses}
+    if cfg.to_dict()["predictor"] == "wag":
+        result["neighbour_shares"] = neighbour_shares(model, tuple(history), future_actions,
+                                                      (*names, "proprio", "action"))
+    return result
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -106,6 +167,13 @@ def _run(args: argparse.Namespace) -> int:
     for name, row in result["poses_at_last_step"].items():
         print(f"{name:10s} {row['agent_px']:9.1f} {row['block_px']:9.1f} {row['angle_rad']:10.3f} "
               f"{row['within_success']:15.1%}")
+    for phase, receivers in result.get("neighbour_shares", {}).items():
+        names = list(receivers) + ["action"]
+        print(f"share of {phase} steps in which the column token is a neighbour of the row token:")
+        print(f"{'':12s}" + "".join(f"{n:>11s}" for n in names))
+        for receiver, row in receivers.items():
+            print(f"{receiver:12s}" + "".join(f"{'-' if n == receiver else format(row[n], '.1%'):>11s}"
+                                              for n in names))
     ignored = [n for n, r in result["tokens"].items() if r["action_effect"] < 1e-8 and n != "background"]
     print(f"probe: {result['windows']} {args.split} windows; tokens that ignore the actions: "
           f"{', '.join(ignored) if ignored else 'none'}")

@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="each --extra-data window appears this many times per epoch (default %(default)s)")
     p.add_argument("--init-from", type=Path, default=None,
                    help="start from this predictor checkpoint's weights (same model config, slots and "
-                        "normalisation), e.g. to fine-tune the shipped wag.pt on --extra-data")
+                        "normalisation; for WaG the graph's settings --graph, --k, --action-edges may differ, "
+                        "they hold no weights), e.g. to fine-tune the shipped wag.pt on --extra-data")
 
     t = p.add_argument_group("training (TrainConfig)")
     defaults = TrainConfig()

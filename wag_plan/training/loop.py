@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked, save_torch_atomic
 from wag_plan.model.checkpoint import PREDICTOR_KIND, build_predictor, checkpoint_dict
-from wag_plan.model.config import PredictorConfig, config_from_dict
+from wag_plan.model.config import GRAPH_FIELDS, PredictorConfig, config_from_dict
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
@@ -220,7 +220,11 @@ def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: s
     """Load ``options.init_from``'s weights, refused unless they were trained for this model on these slots."""
     path = options.init_from
     checkpoint = load_torch_checked(path, PREDICTOR_KIND)
-    check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
+    saved, requested = config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict()
+    if saved["predictor"] == requested["predictor"] == "wag":
+        # The graph holds no weights: the same weights may pass their messages on another graph.
+        saved = {**saved, **{name: requested[name] for name in GRAPH_FIELDS}}
+    check_config_matches(path, saved, requested)
     check_trained_on(path, checkpoint, encoder_hash, stats,
                      other_cache="--init-from weights fit another encoder's slots",
                      other_stats="fine-tune --init-from on the dataset it was trained on")
