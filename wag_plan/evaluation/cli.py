@@ -77,8 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "on GPUs; predictions differ slightly, recorded in results.json)")
     p.add_argument("--workers", type=int, default=RuntimeConfig.workers,
                    help="processes for the oracle's simulator rollouts (default %(default)s)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, where the small per-problem rollouts "
-                        "run fastest single-threaded on a shared machine; torch's own on CUDA)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own, one per core); give 1 when another "
+                        "job shares the cores: contended threads ran the small per-problem rollouts up to 10x slower")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_evaluate)
 

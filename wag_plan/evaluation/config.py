@@ -219,9 +219,10 @@ class RuntimeConfig:
     rollout_chunk: int | None = None
     encode_chunk: int = 512  # frames per encoder call
     workers: int = 2  # processes for the oracle's simulator rollouts (this machine's 2 cores)
-    # torch intra-op threads while evaluating. None = auto: 1 on CPU (the per-problem rollouts
-    # are small ops; on a shared 2-core machine 2 contended threads ran them 10x slower), torch's
-    # own setting on CUDA.
+    # torch intra-op threads while evaluating. None = torch's own (one per core): alone on a
+    # 2-core machine, 2 threads planned a seed 2.9x faster than 1, with the same episodes; with
+    # another job on the cores, 2 contended threads ran the small per-problem rollouts up to 10x
+    # slower, so give 1 there.
     threads: int | None = None
 
     def __post_init__(self) -> None:

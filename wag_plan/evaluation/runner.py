@@ -192,10 +192,7 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
         raise ValueError(f"--episodes {protocol.episodes_per_seed} is more than the {n_rows} start rows "
                          f"(with a goal {protocol.goal_offset} steps ahead) of {bundle_path}")
     old_threads = torch.get_num_threads()
-    threads = opts.runtime.threads
-    if threads is None and resolve_device(opts.runtime.device).type == "cpu":
-        threads = 1
-    apply_threads(threads)  # None leaves torch's own; below 1 is refused
+    apply_threads(opts.runtime.threads)  # None leaves torch's own (one per core); below 1 is refused
     try:
         # Built outside inference mode: the gradient planners differentiate through the model's
         # parameters, which autograd cannot do with tensors made in inference mode.
