@@ -157,7 +157,7 @@ def test_the_future_loss_targets_slots_and_proprio_only() -> None:
                                              window.actions[:, 2:])
     expected = ((slots - window.slots[:, 3:]) ** 2).mean() + 0.5 * ((proprio - window.proprio[:, 3:]) ** 2).mean()
     torch.testing.assert_close(parts.futu, expected)
-    assert float(parts.mask) == 0.0
+    assert float(parts.mask.detach()) == 0.0
     assert model.encoder.n_memory == 5  # slots + proprio keep memories; the action token keeps none
 
 
@@ -173,7 +173,7 @@ def test_the_first_history_frame_reaches_the_encoder_unmasked() -> None:
     torch.testing.assert_close(seen[0], tokens[:, 0])
     hidden = (seen[1][:, :4] == model.mask_token.token).all(dim=-1)  # (batch, slots) masked in frame 1
     assert hidden.sum(dim=1).tolist() == [1] * 8
-    assert float(parts.mask) > 0
+    assert float(parts.mask.detach()) > 0
 
 
 ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + \
@@ -208,7 +208,7 @@ def test_cjepa_trains_one_step() -> None:
     model = CJepaPredictor(CJepaConfig(**TINY_CJEPA))
     parts = model(_window())
     parts.total.backward()
-    assert float(parts.mask) > 0 and float(parts.futu) > 0
+    assert float(parts.mask.detach()) > 0 and float(parts.futu.detach()) > 0
 
 
 STATS = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4, slot_mean=(0.5,) * (4 * DIM), slot_std=0.1)

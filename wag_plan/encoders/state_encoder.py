@@ -76,7 +76,8 @@ class StateEncoder(torch.nn.Module):
         """state: (B, >=5) agent x, y, block x, y, angle -> (B, 4, slot_dim) float32."""
         if state is None:
             raise ValueError("the state encoder needs `state` (B, >=5)")
-        s = torch.as_tensor(np.asarray(state) if not torch.is_tensor(state) else state,
+        # np.array copies: a read-only input (a memory-mapped dataset) must not back a tensor.
+        s = torch.as_tensor(np.array(state, dtype=np.float32) if not torch.is_tensor(state) else state,
                             dtype=torch.float32, device=self.w_pose.device)
         if s.ndim != 2 or s.shape[1] < 5:
             raise ValueError(f"state must be (B, >=5), got {tuple(s.shape)}")

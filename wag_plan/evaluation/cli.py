@@ -74,7 +74,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
                    help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
-                        "on GPUs; predictions differ slightly, recorded in results.json)")
+                        "on GPUs, 7-9x SLOWER on CPUs without bf16 units, e.g. AVX2-only; predictions differ "
+                        "slightly, recorded in results.json)")
     p.add_argument("--workers", type=int, default=RuntimeConfig.workers,
                    help="processes for the oracle's simulator rollouts (default %(default)s)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own, one per core); give 1 when another "
