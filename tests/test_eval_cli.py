@@ -69,6 +69,11 @@ def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
                  "--proprio-weight", "0.5", *FAST]) == 2
     assert "another configuration" in capsys.readouterr().err
+    # Uniform slot weights are recorded as nothing (runs from before the flag keep resuming); others count.
+    assert "slot_weights" not in first["cost"]
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
+                 "--slot-weights", "0", "0", "1", "1", *FAST]) == 2
+    assert "another configuration" in capsys.readouterr().err
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
                  "--precision", "bfloat16", *FAST]) == 2  # the precision is part of the result
     assert "another configuration" in capsys.readouterr().err
@@ -117,6 +122,9 @@ def test_bad_input_gives_clear_errors(checkpoint, tmp_path, capsys):
 
     code, err = run(checkpoint, "--episodes", "100000")
     assert code == 2 and "start rows" in err
+
+    code, err = run(checkpoint, "--slot-weights", "1", "1", "1")
+    assert code == 2 and "3 weights but the model has 4 slots" in err
 
     code, err = run(checkpoint, "--threads", "0")
     assert code == 2 and "threads must be >= 1" in err

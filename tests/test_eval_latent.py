@@ -86,6 +86,23 @@ def test_latent_cost_is_last_step_mse():
     torch.testing.assert_close(cost, torch.full((2,), 1.0 + 0.5 * 4.0))
 
 
+def test_per_slot_weights_weigh_each_slots_mse_and_uniform_ones_give_the_plain_mse():
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    # Slot s is off by s + 1 in every feature: per-slot MSEs 1, 4, 9, 16.
+    pred = LatentState(torch.arange(1.0, 5.0)[None, :, None].expand(3, 4, 8).clone(), torch.zeros(3, 4))
+    goal = LatentState(torch.zeros(3, 4, 8), torch.zeros(3, 4))
+    moving_only = LatentCost(LatentCostConfig(slot_weights=(0, 0, 1, 1)))(pred, goal)
+    torch.testing.assert_close(moving_only, torch.full((3,), (9.0 + 16.0) / 4))
+    uniform = LatentCost(LatentCostConfig(slot_weights=(1, 1, 1, 1)))(pred, goal)
+    torch.testing.assert_close(uniform, LatentCost()(pred, goal))
+    with pytest.raises(ValueError, match="3 weights but the model has 4 slots"):
+        LatentCost(LatentCostConfig(slot_weights=(1, 1, 1)))(pred, goal)
+    for bad in ((), (0, 0, 0, 0), (1, -1, 1, 1)):
+        with pytest.raises(ValueError, match="slot_weights"):
+            LatentCostConfig(slot_weights=bad)
+
+
 def test_the_adapter_hands_the_predictor_normalised_slots_and_decodes_raw_ones():
     from wag_plan.encoders import StateEncoder
     from wag_plan.evaluation.latent_model import EncoderPredictorModel

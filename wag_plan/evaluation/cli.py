@@ -7,7 +7,7 @@ from pathlib import Path
 
 from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
                                         LatentCostConfig, PlannerConfig, ProposalQueryConfig, ProtocolConfig,
-                                        RuntimeConfig, budget_from_flags)
+                                        RuntimeConfig, SLOT_WEIGHTS_HELP, budget_from_flags)
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
@@ -54,6 +54,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weight of the slots' MSE to the goal in the latent cost")
     p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight,
                    help="weight of the z-scored proprio's MSE to the goal in the latent cost")
+    p.add_argument("--slot-weights", type=float, nargs="+", default=None, metavar="W",
+                   help=SLOT_WEIGHTS_HELP)
     p.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight,
                    help="with cem-policy(-grad): add this weight x the mean squared distance (z-scored) of a "
                         "candidate from the proposal policy's actions to its cost (a trust region; 0 = none)")
@@ -112,7 +114,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks),
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
-                              cost_over=args.cost_over, proposal_weight=args.proposal_weight),
+                              cost_over=args.cost_over, proposal_weight=args.proposal_weight,
+                              slot_weights=None if args.slot_weights is None else tuple(args.slot_weights)),
         proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)

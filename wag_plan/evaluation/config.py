@@ -177,7 +177,9 @@ class LatentCostConfig:
 
     cost = slot_weight * MSE(slots) + proprio_weight * MSE(z-scored proprio), at the
     last predicted step (``cost_over="last"``, the protocol) or the best predicted
-    block end (``"min"``). With a proposal policy, ``proposal_weight`` adds that weight
+    block end (``"min"``). ``slot_weights`` (one per slot, in the encoder's order:
+    background, goal zone, block, agent) weighs each slot's MSE inside the slot term,
+    ``sum_s w_s MSE_s / n_slots``; None weighs them alike (the protocol's plain MSE). With a proposal policy, ``proposal_weight`` adds that weight
     times the mean squared distance of the candidate's z-scored actions from the
     policy's: a trust region that keeps the search where the model was trained.
     """
@@ -186,13 +188,23 @@ class LatentCostConfig:
     proprio_weight: float = 1.0
     cost_over: str = "last"
     proposal_weight: float = 0.0
+    slot_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
             raise ValueError(f"cost weights must be >= 0 and not both 0, got {self}")
+        if self.slot_weights is not None:
+            object.__setattr__(self, "slot_weights", tuple(float(w) for w in self.slot_weights))
+            if not self.slot_weights or min(self.slot_weights) < 0 or sum(self.slot_weights) == 0:
+                raise ValueError(f"slot_weights must be one weight >= 0 per slot, not all 0, got {self.slot_weights}")
         _check_cost_over(self.cost_over)
         if self.proposal_weight < 0:
             raise ValueError(f"proposal_weight must be >= 0, got {self.proposal_weight}")
+
+
+SLOT_WEIGHTS_HELP = ("one weight per slot inside the slot term, in the encoder's order: background, goal zone, "
+                     "block, agent (default: all alike, the protocol's MSE; e.g. 0 0 1 1 scores the moving "
+                     "objects only)")
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,22 @@ class LatentCost:
     def __init__(self, config: LatentCostConfig = LatentCostConfig()) -> None:
         self.config = config
 
+    def check_slots(self, n_slots: int) -> None:
+        """Refuses per-slot weights that do not name every slot of the model, before any planning."""
+        weights = self.config.slot_weights
+        if weights is not None and len(weights) != n_slots:
+            raise ValueError(f"--slot-weights gives {len(weights)} weights but the model has {n_slots} slots; "
+                             f"give one per slot, in the encoder's order (background, goal zone, block, agent)")
+
     def __call__(self, predicted: LatentState, goal: LatentState) -> Tensor:
         """predicted, goal: slots (B, S, D), proprio (B, 4) -> costs (B,)."""
-        slot = (predicted.slots - goal.slots).square().mean(dim=(-2, -1))
+        if self.config.slot_weights is None:
+            slot = (predicted.slots - goal.slots).square().mean(dim=(-2, -1))
+        else:
+            self.check_slots(predicted.slots.shape[-2])
+            per_slot = (predicted.slots - goal.slots).square().mean(dim=-1)  # (B, S)
+            weights = per_slot.new_tensor(self.config.slot_weights)
+            slot = (per_slot * weights).sum(dim=-1) / len(self.config.slot_weights)
         proprio = (predicted.proprio - goal.proprio).square().mean(dim=-1)
         return self.config.slot_weight * slot + self.config.proprio_weight * proprio
 

@@ -151,6 +151,17 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
     return agent, header, digests
 
 
+def _cost_header(cost: LatentCostConfig) -> dict[str, Any]:
+    """The cost's settings as results record them; uniform slot weights are left out, so runs made
+    before per-slot weights existed keep their fingerprint (and resume)."""
+    entries = dataclasses.asdict(cost)
+    if entries["slot_weights"] is None:
+        del entries["slot_weights"]
+    else:
+        entries["slot_weights"] = list(entries["slot_weights"])
+    return entries
+
+
 def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str, with_planner: bool,
                   factory: Any = None) -> tuple[LatentPlanningAgent, dict[str, Any], dict[str, str]]:
     """The latent world-model agent of the checkpoint (its proposal loaded for the proposal planners),
@@ -168,7 +179,7 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     digests = {ENCODER_FILE: file_digest(root / ENCODER_FILE),
                PREDICTOR_FILES[model_name]: file_digest(root / PREDICTOR_FILES[model_name])}
     header.update(model=model_name, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
-                  cost=dataclasses.asdict(opts.cost), rollout_precision=opts.rollout_precision,
+                  cost=_cost_header(opts.cost), rollout_precision=opts.rollout_precision,
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
@@ -176,7 +187,9 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
         digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
         if proposal.policy.config.horizon_conditioned:
             header.update(proposal_query=dataclasses.asdict(opts.proposal_query))
-    agent = LatentPlanningAgent(model, factory if with_planner else None, LatentCost(opts.cost),
+    latent_cost = LatentCost(opts.cost)
+    latent_cost.check_slots(model.predictor.config.n_slots)
+    agent = LatentPlanningAgent(model, factory if with_planner else None, latent_cost,
                                 protocol, opts.runtime, name=model_name, proposal=proposal)
     return agent, header, digests
 
