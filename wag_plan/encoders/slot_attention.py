@@ -77,7 +77,12 @@ def _coord_grid(size: int) -> torch.Tensor:
 
 def pixels_to_tensor(pixels: np.ndarray | torch.Tensor, device: torch.device | str = "cpu") -> torch.Tensor:
     """uint8 frames (B, H, W, 3) -> float (B, 3, H, W) in [-1, 1] (white background -> 1)."""
-    x = torch.as_tensor(np.ascontiguousarray(pixels)) if not torch.is_tensor(pixels) else pixels
+    if torch.is_tensor(pixels):
+        x = pixels
+    else:
+        frames = np.ascontiguousarray(pixels)
+        # A read-only array (a memory-mapped dataset) must not back a tensor that may be written in place.
+        x = torch.as_tensor(frames if frames.flags.writeable else frames.copy())
     if x.ndim != 4 or x.shape[-1] != 3:
         raise ValueError(f"pixels must be (B, H, W, 3) uint8, got {tuple(x.shape)}")
     x = x.to(device=device, non_blocking=True).permute(0, 3, 1, 2).float()
