@@ -214,3 +214,16 @@ def test_the_adapter_returns_the_final_frame_of_the_full_rollout():
     assert final.slots.shape == (16, 1, 4, 128)
     torch.testing.assert_close(final.slots, full.slots[:, -1:])
     torch.testing.assert_close(final.proprio, full.proprio[:, -1:])
+
+
+def test_the_mppi_temperature_reaches_mppi_and_only_mppi_records_it():
+    from wag_plan.evaluation.config import PlannerConfig, budget_from_flags
+
+    budget = budget_from_flags("wag", "mppi", None, None, None, None, mppi_temperature=0.01)
+    assert budget is not None and budget.mppi_temperature == 0.01
+    assert make_planner("mppi", budget, 0).temperature == 0.01
+    assert make_planner("mppi", PlannerConfig(), 0).temperature == 1.0  # the library's own default
+    assert budget.settings_of("mppi")["mppi_temperature"] == 0.01
+    assert "mppi_temperature" not in budget.settings_of("cem")  # CEM runs keep their fingerprint
+    with pytest.raises(ValueError, match="mppi_temperature"):
+        PlannerConfig(mppi_temperature=0.0)

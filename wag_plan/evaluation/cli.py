@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the published protocol's)")
     p.add_argument("--refine-steps", type=int, default=None,
                    help=f"the -grad planners' Adam steps through the model (default {_DEFAULT_BUDGET.refine_steps})")
+    p.add_argument("--temperature", type=float, default=None,
+                   help=f"--planner mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature}: "
+                        "nearly uniform weights at the latent cost's scale; try 0.01)")
     p.add_argument("--refine-lr", type=float, default=None,
                    help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
     p.add_argument("--execute-blocks", type=int, default=None,
@@ -101,7 +104,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
     return budget_from_flags(args.model, args.planner, args.samples, args.elites, args.iterations, args.init_std,
-                             args.refine_steps, args.refine_lr)
+                             args.refine_steps, args.refine_lr, args.temperature)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -85,6 +85,9 @@ class PlannerConfig:
 
     refine_steps / refine_lr / refine_count: the gradient planners' Adam steps, learning rate
     (z-scored action units) and how many sequences (CEM's result + its best elites) they refine.
+    mppi_temperature: MPPI's temperature, in cost units (``planners.MPPI``'s default 1.0);
+    the latent cost of a good plan is a few hundredths, so at 1.0 MPPI weighs its samples
+    nearly alike.
     """
 
     num_samples: int = 300
@@ -94,6 +97,7 @@ class PlannerConfig:
     refine_steps: int = 20
     refine_lr: float = 0.05
     refine_count: int = 4
+    mppi_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         if min(self.num_samples, self.num_elites, self.iterations, self.refine_steps, self.refine_count) < 1:
@@ -104,6 +108,16 @@ class PlannerConfig:
             raise ValueError(f"init_std must be > 0, got {self.init_std}")
         if not self.refine_lr > 0:
             raise ValueError(f"refine_lr must be > 0, got {self.refine_lr}")
+        if not self.mppi_temperature > 0:
+            raise ValueError(f"mppi_temperature must be > 0, got {self.mppi_temperature}")
+
+    def settings_of(self, planner: str) -> dict[str, Any]:
+        """The settings that ``planner`` reads, as results record them (and resume compares):
+        MPPI's temperature only for MPPI, so other planners' runs keep their fingerprint."""
+        settings = dataclasses.asdict(self)
+        if planner != "mppi":
+            del settings["mppi_temperature"]
+        return settings
 
     def label(self) -> str:
         return f"{self.num_samples}/{self.num_elites}/{self.iterations}"
@@ -130,12 +144,13 @@ def default_budget(model: str, planner: str) -> PlannerConfig:
 
 def budget_from_flags(model: str, planner: str, samples: int | None, elites: int | None,
                       iterations: int | None, init_std: float | None, refine_steps: int | None = None,
-                      refine_lr: float | None = None) -> PlannerConfig | None:
-    """``--samples/--elites/--iterations/--init-std/--refine-steps/--refine-lr`` over
+                      refine_lr: float | None = None, mppi_temperature: float | None = None
+                      ) -> PlannerConfig | None:
+    """``--samples/--elites/--iterations/--init-std/--refine-steps/--refine-lr/--temperature`` over
     :func:`default_budget`; None when none is given (the run then uses the default). Elites
     default to at most the samples."""
     given = {"num_samples": samples, "iterations": iterations, "init_std": init_std,
-             "refine_steps": refine_steps, "refine_lr": refine_lr}
+             "refine_steps": refine_steps, "refine_lr": refine_lr, "mppi_temperature": mppi_temperature}
     if elites is None and all(v is None for v in given.values()):
         return None
     base = default_budget(model, planner)

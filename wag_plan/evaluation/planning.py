@@ -38,5 +38,6 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
         return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
                    init_std=c.init_std, seed=seed)
     if name == "mppi":
-        return cls(num_samples=c.num_samples, iterations=c.iterations, init_std=c.init_std, seed=seed)
+        return cls(num_samples=c.num_samples, iterations=c.iterations, init_std=c.init_std,
+                   temperature=c.mppi_temperature, seed=seed)
     return cls(num_samples=c.num_samples * c.iterations, init_std=c.init_std, seed=seed)

@@ -118,7 +118,7 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
     if opts.planner == "policy":
         header.update(planner_budget="none (the proposal policy's actions, no search)")
     else:
-        header.update(planner_budget=budget.label(), planner_config=dataclasses.asdict(budget))
+        header.update(planner_budget=budget.label(), planner_config=budget.settings_of(opts.planner))
 
     def factory(seed: int) -> Any:
         return make_planner(opts.planner, budget, seed)
