@@ -46,8 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--refine-steps", type=int, default=None,
                    help=f"the -grad planners' Adam steps through the model (default {_DEFAULT_BUDGET.refine_steps})")
     p.add_argument("--temperature", type=float, default=None,
-                   help=f"--planner mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature}: "
-                        "nearly uniform weights at the latent cost's scale; try 0.01)")
+                   help=f"--planner mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature}; "
+                        "smaller = greedier)")
     p.add_argument("--refine-lr", type=float, default=None,
                    help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
     p.add_argument("--execute-blocks", type=int, default=None,

@@ -85,9 +85,7 @@ class PlannerConfig:
 
     refine_steps / refine_lr / refine_count: the gradient planners' Adam steps, learning rate
     (z-scored action units) and how many sequences (CEM's result + its best elites) they refine.
-    mppi_temperature: MPPI's temperature, in cost units (``planners.MPPI``'s default 1.0);
-    the latent cost of a good plan is a few hundredths, so at 1.0 MPPI weighs its samples
-    nearly alike.
+    mppi_temperature: MPPI's temperature, in cost units (``planners.MPPI``'s default 1.0).
     """
 
     num_samples: int = 300
