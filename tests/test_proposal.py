@@ -164,6 +164,14 @@ def test_policy_and_cem_policy_planners_run_and_are_deterministic(checkpoint: Pa
                  "--elites", "2", "--iterations", "2", "--out", str(tmp_path / "c"), *FAST]) == 0
     c = json.loads((tmp_path / "c" / "results.json").read_text())
     assert c["planner_budget"] == "8/2/2" and c["planner_config"]["init_std"] == 0.5
+    # iCEM from the policy, in the trust region: the same start, deterministic.
+    for out in ("d", "e"):
+        assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "icem-policy", "--samples", "8",
+                     "--elites", "2", "--iterations", "2", "--proposal-weight", "3", "--out", str(tmp_path / out),
+                     *FAST]) == 0
+    d, e = (json.loads((tmp_path / x / "results.json").read_text()) for x in "de")
+    assert d["planner"] == "icem-policy" and d["planner_config"]["init_std"] == 0.5
+    assert d["records"] == e["records"]
 
 
 def test_a_horizon_conditioned_policy_trains_and_runs_in_a_closed_loop(data_dir: Path, checkpoint: Path,

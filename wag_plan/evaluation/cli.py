@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=_DEFAULT_PROTOCOL.episodes_per_seed, help="episodes per seed")
     p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
                    help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
-                        "checkpoint's proposal policy, std 0.5) | policy (the proposal policy's actions, no "
+                        "checkpoint's proposal policy, std 0.5), icem-policy (iCEM from it) | policy (the proposal policy's actions, no "
                         "search) | cem-grad, cem-policy-grad (the same, then gradient refinement through the "
                         "world model); or the model-free lower bounds random (random actions) and noop (zero "
                         "relative actions)")

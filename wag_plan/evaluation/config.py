@@ -14,13 +14,13 @@ from typing import Any
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
 PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-grad", "cem-policy", "cem-policy-grad",
-                                  "policy", "random", "noop")
+                                  "icem-policy", "policy", "random", "noop")
 MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle")
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
 # Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):
-# "policy" executes its proposal as it is; "cem-policy" starts CEM from it.
-PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "cem-policy-grad", "policy")
+# "policy" executes its proposal as it is; "cem-policy" starts CEM from it, "icem-policy" iCEM.
+PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "cem-policy-grad", "icem-policy", "policy")
 # Planners that refine CEM's result by gradient descent through the world model (differentiable
 # models only: not the oracle).
 GRADIENT_PLANNERS: tuple[str, ...] = ("cem-grad", "cem-policy-grad")

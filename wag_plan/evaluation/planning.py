@@ -8,7 +8,7 @@ from wag_plan.evaluation.config import GRADIENT_PLANNERS, PlannerConfig
 
 # --planner name -> class name in the planners package.
 _PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting",
-                    "cem-policy": "CEM", "cem-grad": "CEM", "cem-policy-grad": "CEM"}
+                    "cem-policy": "CEM", "cem-grad": "CEM", "cem-policy-grad": "CEM", "icem-policy": "ICEM"}
 
 
 def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
@@ -34,7 +34,7 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
         base = make_planner("cem", config, seed)
         return planners.GradientRefinement(base=base, steps=c.refine_steps, lr=c.refine_lr,
                                            num_refined=min(c.refine_count, c.num_elites + 1))
-    if name in ("cem", "icem", "cem-policy"):
+    if name in ("cem", "icem", "cem-policy", "icem-policy"):
         return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
                    init_std=c.init_std, seed=seed)
     if name == "mppi":
