@@ -98,6 +98,7 @@ def test_per_slot_weights_weigh_each_slots_mse_and_uniform_ones_give_the_plain_m
     torch.testing.assert_close(uniform, LatentCost()(pred, goal))
     with pytest.raises(ValueError, match="3 weights but the model has 4 slots"):
         LatentCost(LatentCostConfig(slot_weights=(1, 1, 1)))(pred, goal)
+    assert LatentCostConfig(slot_weights=[0, 0, 1, 1]).slot_weights == (0.0, 0.0, 1.0, 1.0)  # as argparse gives it
     for bad in ((), (0, 0, 0, 0), (1, -1, 1, 1)):
         with pytest.raises(ValueError, match="slot_weights"):
             LatentCostConfig(slot_weights=bad)

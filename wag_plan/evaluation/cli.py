@@ -28,8 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=_DEFAULT_PROTOCOL.episodes_per_seed, help="episodes per seed")
     p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
                    help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
-                        "checkpoint's proposal policy, std 0.5), icem-policy (iCEM from it) | policy (the proposal policy's actions, no "
-                        "search) | cem-grad, cem-policy-grad (the same, then gradient refinement through the "
+                        "checkpoint's proposal policy, std 0.5), icem-policy (iCEM from it) | policy (the "
+                        "proposal policy's actions, no search) | cem-grad, cem-policy-grad (the same, then gradient refinement through the "
                         "world model); or the model-free lower bounds random (random actions) and noop (zero "
                         "relative actions)")
     p.add_argument("--model", choices=MODEL_NAMES, default="wag",
@@ -45,11 +45,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the published protocol's)")
     p.add_argument("--refine-steps", type=int, default=None,
                    help=f"the -grad planners' Adam steps through the model (default {_DEFAULT_BUDGET.refine_steps})")
+    p.add_argument("--refine-lr", type=float, default=None,
+                   help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
     p.add_argument("--temperature", type=float, default=None,
                    help=f"--planner mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature}; "
                         "smaller = greedier)")
-    p.add_argument("--refine-lr", type=float, default=None,
-                   help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
     p.add_argument("--execute-blocks", type=int, default=None,
                    help=f"blocks of each plan executed before replanning (default: all {_DEFAULT_PROTOCOL.horizon}, "
                         "the published protocol; 1 = replan every block, closed loop)")
@@ -118,7 +118,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight,
-                              slot_weights=None if args.slot_weights is None else tuple(args.slot_weights)),
+                              slot_weights=args.slot_weights),
         proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)

@@ -192,16 +192,17 @@ class LatentCostConfig:
     last predicted step (``cost_over="last"``, the protocol) or the best predicted
     block end (``"min"``). ``slot_weights`` (one per slot, in the encoder's order:
     background, goal zone, block, agent) weighs each slot's MSE inside the slot term,
-    ``sum_s w_s MSE_s / n_slots``; None weighs them alike (the protocol's plain MSE). With a proposal policy, ``proposal_weight`` adds that weight
-    times the mean squared distance of the candidate's z-scored actions from the
-    policy's: a trust region that keeps the search where the model was trained.
+    ``sum_s w_s MSE_s / n_slots``; None weighs them alike (the protocol's plain MSE). With
+    a proposal policy, ``proposal_weight`` adds that weight times the mean squared distance
+    of the candidate's z-scored actions from the policy's: a trust region that keeps the
+    search where the model was trained.
     """
 
     slot_weight: float = 1.0
     proprio_weight: float = 1.0
     cost_over: str = "last"
     proposal_weight: float = 0.0
-    slot_weights: tuple[float, ...] | None = None
+    slot_weights: tuple[float, ...] | None = None  # any sequence is stored as a tuple of floats
 
     def __post_init__(self) -> None:
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
