@@ -146,6 +146,28 @@ def test_keep_last_writes_the_latest_weights_even_with_nothing_left_to_train(dat
         train_slot_encoder(data, out, steps=1, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, keep="first")
 
 
+def test_resume_keeps_weights_saved_after_the_state_when_they_score_better(data, tmp_path):
+    """A run stopped between writing ``out`` and its state leaves ``out`` one validation ahead:
+    the resumed run must not replace it with weights that only beat the state's older best."""
+    out = tmp_path / "enc.pt"
+    cfg = TrainConfig(batch_size=8, val_every=2, val_frames=32, warmup_steps=2)
+    train_slot_encoder(data, out, steps=4, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False)
+    ahead = torch.load(out, weights_only=True)
+    ahead["info"] = dict(ahead["info"], step=5, val=dict(ahead["info"]["val"], score=2.0))  # no real score reaches 2
+    torch.save(ahead, out)
+    train_slot_encoder(data, out, steps=10, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False, resume=True)
+    assert torch.load(out, weights_only=True)["info"]["step"] == 5
+    assert torch.load(tmp_path / "enc.pt.state.pt", weights_only=True)["best_score"] == 2.0
+    # Weights older than the state (the usual case) do not override the state's own best.
+    train_slot_encoder(data, tmp_path / "b.pt", steps=4, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False)
+    behind = torch.load(tmp_path / "b.pt", weights_only=True)
+    behind["info"] = dict(behind["info"], step=2, val=dict(behind["info"]["val"], score=2.0))
+    torch.save(behind, tmp_path / "b.pt")
+    train_slot_encoder(data, tmp_path / "b.pt", steps=6, cfg=cfg, model_cfg=SMALL, device="cpu", progress=False,
+                       resume=True)
+    assert torch.load(tmp_path / "b.pt.state.pt", weights_only=True)["best_score"] < 2.0
+
+
 def test_metrics_read_the_decoders_masks_and_attention_ones_are_prefixed(data):
     """The targets are judged on what the slots alone draw (the decoder); the attention masks keep
     their own, prefixed, metrics."""

@@ -20,8 +20,8 @@ only hides a slot in training that planning never hides) and a cosine
 learning-rate schedule that ends within the time cap.
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
-its command line, every call's commit and whether the checkout was modified,
-and wall time). Rerunning the same command skips finished stages and restarts
+its command line, every call's commit, whether the checkout was modified, how
+the call ended and its wall time; ``total_wall_s`` sums a stage's calls). Rerunning the same command skips finished stages and restarts
 an interrupted one with its own ``--resume``; a finished stage whose arguments
 differ from the ones asked for now is refused, naming it. ``--rerun-from STAGE``
 runs STAGE and every later one again (after a change to their flags): their
@@ -279,13 +279,25 @@ def _run_stage(stage: Stage, log: StageLog, out: Path) -> None:
                git_commit=commit, git_dirty=dirty, attempts=attempts)
     print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
     start = time.time()
-    # A subprocess per stage: each command owns its process (threads, progress bars, memory).
-    result = subprocess.run([sys.executable, "-m", "wag_plan", *argv])
+    ended = "interrupted"
+    try:
+        # A subprocess per stage: each command owns its process (threads, progress bars, memory).
+        result = subprocess.run([sys.executable, "-m", "wag_plan", *argv])
+        ended = "finished" if result.returncode == 0 else f"failed (exit {result.returncode})"
+    finally:
+        # Recorded however the call ends (a failure, Ctrl-C), so that the time spent on a stage's
+        # unfinished calls is not lost from its total; only a SIGKILL of this process escapes it.
+        attempts[-1].update(wall_s=round(time.time() - start, 1), ended=ended)
+        log.record(stage.name, attempts=attempts, total_wall_s=stage_wall_seconds(attempts))
     if result.returncode != 0:
         raise StageFailed(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
                            "with the same arguments to resume")
-    attempts[-1]["wall_s"] = round(time.time() - start, 1)
-    log.record(stage.name, status="finished", wall_s=attempts[-1]["wall_s"], attempts=attempts)
+    log.record(stage.name, status="finished", wall_s=attempts[-1]["wall_s"])
+
+
+def stage_wall_seconds(attempts: list[dict[str, Any]]) -> float:
+    """Wall seconds of all of a stage's calls that recorded one (a resumed stage spans several)."""
+    return round(sum(a.get("wall_s", 0.0) for a in attempts), 1)
 
 
 def check_finished_stages(stages: list[Stage], log: StageLog, out: Path) -> None:
@@ -448,7 +460,7 @@ def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | N
             continue
         _run_stage(stage, log, out)
     path = write_provenance(cfg, out, log, command)
-    total = sum(e.get("wall_s", 0.0) for e in log.entries.values())
+    total = sum(e.get("total_wall_s", e.get("wall_s", 0.0)) for e in log.entries.values())
     results = _read_json(_paths(out)["eval"] / "results.json") or {}
     print(f"reproduce: checkpoint {path.parent} ({total / 60:.1f} min of stages); mean success "
           f"{results.get('mean_success_rate', float('nan')):.3f} over seeds {list(cfg.eval_seeds)}")

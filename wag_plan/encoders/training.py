@@ -91,6 +91,21 @@ def evaluate(model: SlotAutoencoder, pixels: np.ndarray, masks: np.ndarray) -> d
     return res
 
 
+def _saved_best_score(out: Path, state_step: int) -> float:
+    """The score of the weights at ``out`` when they are newer than the training state.
+
+    ``out`` is written before the state, so a run stopped between the two leaves ``out`` one
+    validation ahead; its score must stay the one to beat, or the resumed run could replace
+    those weights with worse ones whose score merely beats the state's older best.
+    """
+    if not out.is_file():
+        return -math.inf
+    info = load_torch_checked(out, "slot_encoder").get("info", {})
+    if info.get("step", -1) <= state_step or info.get("score_of", SCORE_OF) != SCORE_OF:
+        return -math.inf
+    return float(info.get("val", {}).get("score", -math.inf))
+
+
 def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "supervised",
                        steps: int | None = None, minutes: float | None = None,
                        cfg: TrainConfig = TrainConfig(), model_cfg: SlotEncoderConfig | None = None,
@@ -144,6 +159,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
         if st.get("score_of") != SCORE_OF:  # a state from when the score read the attention masks
             best_score = -math.inf
         cpu_s = st.get("trained_cpu_s", 0.0)
+        best_score = max(best_score, _saved_best_score(out, st["step"]))
         if "rng_state" in st:  # the batch and decoder-cell streams where they stood: resume continues exactly
             rng.bit_generator.state = st["rng_state"]
             cell_gen_state = st["cell_gen_state"]
@@ -183,7 +199,7 @@ def train_slot_encoder(data_dir: str | Path, out: str | Path, objective: str = "
             best_info = {"objective": objective, "step": step, "train_s": round(now_s, 1),
                          "train_cpu_s": round(now_cpu, 1),
                          "val": {k: v for k, v in m.items() if isinstance(v, (int, float, bool))},
-                         "train_config": asdict(cfg), "data_dir": str(data_dir)}
+                         "train_config": asdict(cfg), "data_dir": str(data_dir), "score_of": SCORE_OF}
             save_torch_atomic(out, model.checkpoint(best_info))
         save_torch_atomic(state_path, {"kind": TRAIN_STATE_KIND, "config": asdict(model_cfg),
                                        "train_config": asdict(cfg), "data_fingerprint": data_fingerprint,
