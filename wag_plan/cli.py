@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.evaluation.cli",
     "wag_plan.evaluation.exploitation",
     "wag_plan.evaluation.cost_trace",
+    "wag_plan.evaluation.compare",
     "wag_plan.reproduce",
 )
 

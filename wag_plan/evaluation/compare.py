@@ -1,0 +1,80 @@
+"""Paired comparison of two evaluations on the same episodes: ``wag-plan compare A B``.
+
+Two planners run on the same start/goal pairs succeed on mostly the same
+episodes, so the difference of their success counts is judged by the episodes
+where they disagree, not by the spread over seeds: of the ``n`` discordant
+episodes, A alone solved ``a`` and B alone ``b``; under "equally good" each
+discordant episode is A's with probability 1/2, and the exact two-sided sign
+test (McNemar's exact test) gives the p-value of a split at least as uneven.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+# Fields that identify an episode: the same seed, index and rows, and the same start state (two
+# bundles of the same shape draw the same rows, from other trajectories).
+_EPISODE_KEY = ("seed", "index", "start_row", "goal_row")
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    episodes: int
+    successes_a: int
+    successes_b: int
+    only_a: int     # episodes A solved and B did not
+    only_b: int
+    p_value: float  # exact two-sided sign test on only_a vs only_b
+
+
+def sign_test_p_value(only_a: int, only_b: int) -> float:
+    """Exact two-sided p-value of ``only_a`` against ``only_b`` discordant pairs (1.0 when there are none)."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def _records(path: Path) -> dict[tuple[Any, ...], bool]:
+    file = path / "results.json" if path.is_dir() else path
+    if not file.is_file():
+        raise FileNotFoundError(f"{file} not found: give a results.json of `wag-plan evaluate` or its --out folder")
+    results = json.loads(file.read_text())
+    records = results.get("records")
+    if results.get("kind") != "wag_plan_evaluation" or not isinstance(records, list):
+        raise ValueError(f"{file} is not a `wag-plan evaluate` results file with per-episode records")
+    return {(*(r[k] for k in _EPISODE_KEY), *r["start_state"]): bool(r["success"]) for r in records}
+
+
+def compare(a: Path, b: Path) -> PairedComparison:
+    """Pair the episodes of results ``a`` and ``b``; refuse unless they hold the same episodes."""
+    ra, rb = _records(a), _records(b)
+    if set(ra) != set(rb):
+        raise ValueError(f"{a} and {b} hold different episodes ({len(set(ra) ^ set(rb))} not in both): a paired "
+                         "comparison needs the same seeds, --episodes and episodes file")
+    only_a = sum(ra[k] and not rb[k] for k in ra)
+    only_b = sum(rb[k] and not ra[k] for k in ra)
+    return PairedComparison(len(ra), sum(ra.values()), sum(rb.values()), only_a, only_b,
+                            sign_test_p_value(only_a, only_b))
+
+
+def _run(args: argparse.Namespace) -> int:
+    c = compare(args.a, args.b)
+    print(f"A {args.a}: {c.successes_a} of {c.episodes} solved\nB {args.b}: {c.successes_b} of {c.episodes} solved")
+    print(f"summary: A alone solved {c.only_a}, B alone {c.only_b} of {c.episodes} paired episodes; exact sign "
+          f"test p = {c.p_value:.3f} (two-sided)")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("compare", help="paired comparison of two evaluations on the same episodes",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("a", type=Path, help="results.json (or the --out folder) of one `wag-plan evaluate`")
+    p.add_argument("b", type=Path, help="the other, on the same seeds and episodes")
+    p.set_defaults(func=_run)
