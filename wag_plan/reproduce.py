@@ -21,8 +21,9 @@ learning-rate schedule that ends within the time cap.
 
 Resume: ``OUT/stages.json`` records each stage as started or finished (with
 its command line, every call's commit, whether the checkout was modified, how
-the call ended and its wall time; ``total_wall_s`` sums a stage's calls). Rerunning the same command skips finished stages and restarts
-an interrupted one with its own ``--resume``; a finished stage whose arguments
+the call ended and its wall time; ``total_wall_s`` sums a stage's calls).
+Rerunning the same command skips finished stages and restarts an interrupted
+one with its own ``--resume``; a finished stage whose arguments
 differ from the ones asked for now is refused, naming it. ``--rerun-from STAGE``
 runs STAGE and every later one again (after a change to their flags): their
 records, their outputs and the checkpoint's old provenance (and its assembled

@@ -29,9 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
                    help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
                         "checkpoint's proposal policy, std 0.5), icem-policy (iCEM from it) | policy (the "
-                        "proposal policy's actions, no search) | cem-grad, cem-policy-grad (the same, then gradient refinement through the "
-                        "world model); or the model-free lower bounds random (random actions) and noop (zero "
-                        "relative actions)")
+                        "proposal policy's actions, no search) | cem-grad, cem-policy-grad (the same, then "
+                        "gradient refinement through the world model); or the model-free lower bounds random "
+                        "(random actions) and noop (zero relative actions)")
     p.add_argument("--model", choices=MODEL_NAMES, default="wag",
                    help="wag | cjepa (latent world models) | oracle (the true simulator, privileged)")
     p.add_argument("--samples", type=int, default=None,
