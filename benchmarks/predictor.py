@@ -23,6 +23,7 @@ the numbers.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -46,6 +47,7 @@ DATASET_WINDOWS = 200_000 - 25 * 700  # ~200k rows in ~700 episodes; a 6-frame w
 MODELS = {
     "wag": WagConfig(),
     f"wag_w{PAPER_MLP_WIDTH}": WagConfig(mlp_width=PAPER_MLP_WIDTH),
+    "wag_edge": WagConfig(messages="edge"),
     "cjepa": CJepaConfig(),
 }
 
@@ -172,6 +174,8 @@ def main() -> int:
         shipped = WagConfig(pred_len=5, action_edges="all")
         runs = (("rollout_ms", WagConfig(), torch.float32, True), ("rollout_ms_bf16", WagConfig(), torch.bfloat16, True),
                 ("rollout_ms_shipped", shipped, torch.float32, True),
+                # The same with per-edge messages (--messages edge), against the line above.
+                ("rollout_ms_shipped_edge", dataclasses.replace(shipped, messages="edge"), torch.float32, True),
                 ("rollout_ms_shipped_bf16", shipped, torch.bfloat16, True),
                 # Every frame read out (what a caller of rollout() gets by default), the baseline.
                 ("rollout_ms_all_steps", WagConfig(), torch.float32, False),
@@ -212,6 +216,8 @@ def main() -> int:
         "rollout_ms_slide": rollout_ms(WagConfig(beyond_horizon="slide"), device, args.repeats),
         # The shipped checkpoint's settings (wag-plan reproduce): T_p 5, action edges to all nodes.
         "rollout_ms_shipped": rollout_ms(WagConfig(pred_len=5, action_edges="all"), device, args.repeats),
+        "rollout_ms_shipped_edge": rollout_ms(WagConfig(pred_len=5, action_edges="all", messages="edge"), device,
+                                              args.repeats),
         "rollout_ms_bf16": rollout_ms(WagConfig(), device, args.repeats, dtype=torch.bfloat16),
         "rollout_ms_shipped_bf16": rollout_ms(WagConfig(pred_len=5, action_edges="all"), device, args.repeats,
                                               dtype=torch.bfloat16),

@@ -194,3 +194,13 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
     assert ranking["candidates"] == 4 and -1.0 <= ranking["spearman"] <= 1.0 and -1.0 <= ranking["encoder_spearman"] <= 1.0
     assert ranking["true_cost_best"] <= min(ranking["true_cost_mean"], ranking["true_cost_plan"])
     assert all(row["true_cost_best"] <= row["true_cost_model_choice"] for row in result["records"])
+
+
+def test_within_budget_reaches_the_cost_and_the_results(checkpoint, tmp_path):
+    out = tmp_path / "within"
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out), "--execute-blocks",
+                 "1", "--cost-over", "min", "--within-budget", *FAST]) == 0
+    assert json.loads((out / "results.json").read_text())["cost"]["within_budget"] is True
+    plain = tmp_path / "plain"
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(plain), *FAST]) == 0
+    assert "within_budget" not in json.loads((plain / "results.json").read_text())["cost"]  # old fingerprints

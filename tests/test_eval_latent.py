@@ -228,3 +228,40 @@ def test_the_mppi_temperature_reaches_mppi_and_only_mppi_records_it():
     assert "mppi_temperature" not in budget.settings_of("cem")  # CEM runs keep their fingerprint
     with pytest.raises(ValueError, match="mppi_temperature"):
         PlannerConfig(mppi_temperature=0.0)
+
+
+def test_a_cost_within_budget_reads_only_the_leading_steps():
+    from wag_plan.evaluation.config import LatentCostConfig
+    from wag_plan.evaluation.costs import blocks_in_budget
+
+    slots = torch.stack([torch.full((2, 4, 8), v) for v in (2.0, 0.0, 1.0)], dim=1)  # step costs 4, 0, 1
+    pred = LatentState(slots, torch.zeros(2, 3, 4))
+    goal = LatentState(torch.zeros(1, 4, 8), torch.zeros(1, 4))
+    best = LatentCost(LatentCostConfig(cost_over="min"))
+    torch.testing.assert_close(best.of_rollout(pred, goal, torch.tensor([1, 3])), torch.tensor([4.0, 0.0]))
+    torch.testing.assert_close(LatentCost().of_rollout(pred, goal, torch.tensor([2, 1])), torch.tensor([0.0, 4.0]))
+    np.testing.assert_array_equal(blocks_in_budget(np.array([50, 25, 10, 3, 0]), 5, 5), [5, 5, 2, 1, 1])
+
+
+def test_within_budget_plans_reach_the_goal_in_the_steps_left(request_with_state):
+    """Ten env steps left: scored on all 5 blocks the plan spreads its motion over 25 steps, so
+    what the episode still executes (2 blocks) stops short; scored within the budget it arrives."""
+    import dataclasses
+
+    from wag_plan.evaluation.config import LatentCostConfig
+
+    req = dataclasses.replace(request_with_state, steps_left=np.full(request_with_state.n, 10, dtype=np.int64))
+    start, target = req.history_state[:, -1, :2], req.goal_state[:, :2]
+    far = np.linalg.norm(target - start, axis=1) > 30
+    assert far.sum() >= 2
+
+    def error_after_two_blocks(within: bool, chunk: int | None) -> np.ndarray:
+        agent = LatentPlanningAgent(KinematicStubModel(), lambda seed: make_planner("cem", PlannerConfig(
+            num_samples=200, num_elites=20, iterations=8), seed), LatentCost(LatentCostConfig(within_budget=within)),
+            PROTOCOL, RuntimeConfig(rollout_chunk=chunk))
+        actions = agent.plan(req, 1)
+        return np.linalg.norm(start + 100 * actions[:, :10].sum(axis=1) - target, axis=1)[far]
+
+    whole, within = error_after_two_blocks(False, None), error_after_two_blocks(True, None)
+    assert np.all(within < 0.5 * whole)
+    np.testing.assert_allclose(error_after_two_blocks(True, 7), within, atol=1e-4)  # chunked: the same plans

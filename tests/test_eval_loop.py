@@ -212,3 +212,36 @@ def test_the_oracle_starts_from_an_agent_that_sees_observations_only(bundle, eas
     oracle = OracleAgent(lambda seed: make_planner("cem", budget, seed), PROTOCOL, m, s, start_from=spy)
     run_seed(easy_episodes, oracle, PROTOCOL, bundle.render_size)
     assert spy.requests and all(type(r) is PlanRequest for r in spy.requests)
+
+
+class LengthSpyPool(SimulatorPool):
+    """Records the number of env steps of every simulated candidate batch, per problem."""
+
+    def __init__(self) -> None:
+        super().__init__(1)
+        self.lengths: dict[bytes, set[int]] = {}
+
+    def costs(self, snapshots, goals, actions_rel, cost):
+        for snapshot in snapshots:
+            self.lengths.setdefault(snapshot.tobytes(), set()).add(actions_rel.shape[2])
+        return super().costs(snapshots, goals, actions_rel, cost)
+
+
+def test_the_oracle_within_budget_simulates_only_the_steps_left(bundle, easy_episodes):
+    import dataclasses
+
+    class PrivilegedSpy(SpyAgent):
+        privileged = True
+
+    spy = PrivilegedSpy()
+    run_seed(easy_episodes, spy, PROTOCOL, bundle.render_size)
+    request = dataclasses.replace(spy.requests[0], steps_left=np.array([50, 10, 3], dtype=np.int64))
+    m, s = bundle.meta["action_rel_mean"], bundle.meta["action_rel_std"]
+    budget = PlannerConfig(num_samples=8, num_elites=2, iterations=2)
+    keys = [snapshot.tobytes() for snapshot in np.asarray(request.sim_state, dtype=np.float64)]
+    for within, expected in ((False, [25, 25, 25]), (True, [25, 10, 3])):
+        oracle = OracleAgent(lambda seed: make_planner("cem", budget, seed), PROTOCOL, m, s,
+                             cost=OracleCostConfig(within_budget=within))
+        oracle.pool = LengthSpyPool()
+        assert oracle.plan(request, 0).shape == (3, 25, 2)
+        assert [oracle.pool.lengths[k] for k in keys] == [{n} for n in expected]

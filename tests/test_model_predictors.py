@@ -182,6 +182,8 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
     [dict(mask_scope=s) for s in ("batch", "instance")] + \
     [dict(tgnn=False), dict(memory_predictor=False), dict(beyond_horizon="slide"),
      dict(action_edges="all"), dict(action_edges="all", graph="none", masking="random"),
+     dict(messages="edge"), dict(messages="edge", action_edges="all", masking="none"),
+     dict(messages="edge", graph="none", masking="random"), dict(messages="edge", graph="uniform-iid"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -196,6 +198,56 @@ def test_every_ablation_switch_builds_trains_and_rolls_out(switches: dict) -> No
     with torch.no_grad():
         out = model.eval().rollout(*_history(3, horizon=5))
     assert out.slots.shape == (3, 5, 4, DIM) and torch.isfinite(out.slots).all()
+
+
+def test_edge_messages_depend_on_the_receiver_node_messages_do_not() -> None:
+    """What sets EdgeMlpGnn apart: what a node hears from the same neighbour changes with the
+    receiver's own features (how it stands relative to the sender); TemporalGnn's message is a
+    map of the neighbours alone."""
+    from wag_plan.model.graph import Graph
+    from wag_plan.model.tgnn import EdgeMlpGnn, TemporalGnn
+
+    torch.manual_seed(0)
+    graph = Graph(torch.tensor([[[1], [0]]]), torch.ones(1, 2, 1))  # node 0 hears node 1 and vice versa
+    sender, receivers = torch.randn(DIM), torch.randn(2, DIM)
+
+    def heard(layer: EdgeMlpGnn | TemporalGnn, receiver: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return layer.messages(torch.stack([receiver, sender])[None], graph, 1)
+
+    edge, node = EdgeMlpGnn(DIM, 32), TemporalGnn(DIM, 32)
+    assert (heard(edge, receivers[0]) - heard(edge, receivers[1])).abs().max() > 1e-3
+    torch.testing.assert_close(heard(node, receivers[0]), heard(node, receivers[1]))
+
+
+def test_edge_messages_sum_over_the_listed_neighbours_with_their_weights() -> None:
+    """The gathered edges agree with a dense sum over every (receiver, node) pair weighted by the
+    adjacency, duplicates in a neighbour list counted as often as they are listed."""
+    from wag_plan.model.graph import Graph
+    from wag_plan.model.tgnn import EdgeMlpGnn
+
+    torch.manual_seed(0)
+    layer = EdgeMlpGnn(DIM, 32)
+    nodes = torch.randn(3, 6, DIM)
+    neighbours = torch.tensor([[0, 2, 2], [3, 4, 5], [1, 1, 1], [5, 0, 2], [2, 3, 4], [0, 1, 2]]).expand(3, -1, -1)
+    graph = Graph(neighbours, torch.rand(3, 6, 3))
+    with torch.no_grad():
+        normed = layer.norm(nodes)
+        pairs = torch.relu(layer.receiver_weight(normed[:, :5, None]) + layer.sender_weight(normed)[:, None])
+        dense = layer.message_weight((graph.adjacency()[:, :5, :, None] * pairs).sum(2) / 3)
+        torch.testing.assert_close(layer.messages(nodes, graph, 5), dense)
+
+
+def test_edge_messages_are_checked_and_saved_in_the_config(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="messages must be one of"):
+        WagConfig(messages="pairs")
+    cfg = WagConfig(**TINY_WAG, messages="edge")
+    torch.manual_seed(0)
+    path = tmp_path / "edge.pt"
+    save_torch_atomic(path, checkpoint_dict(build_predictor(cfg).eval(), STATS, "somehash", epoch=1, val_loss=0.5))
+    assert load_predictor(path).predictor.config.messages == "edge"
+    with pytest.raises(ValueError, match="different config"):
+        load_predictor(path, requested=WagConfig(**TINY_WAG))
 
 
 def test_graph_none_refuses_graph_scored_masking() -> None:
@@ -243,7 +295,8 @@ def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp
     model = build_predictor(cfg).eval()
     saved = checkpoint_dict(model, STATS, "somehash", epoch=1, val_loss=0.5)
     assert cfg.action_edges == WagConfig.action_edges  # the default, so dropping the field loses nothing
-    del saved["config"]["action_edges"]
+    assert cfg.messages == WagConfig.messages
+    del saved["config"]["action_edges"], saved["config"]["messages"]
     path = tmp_path / "old.pt"
     save_torch_atomic(path, saved)
     assert load_predictor(path, requested=cfg).predictor.config == cfg

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
 from wag_plan.evaluation.cost_trace import CostTrace
-from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.costs import LatentCost, blocks_in_budget
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
 
 GPU_ROLLOUT_CHUNK = 16_384
@@ -142,13 +142,17 @@ class LatentPlanningAgent:
             raise ValueError(f"rollout_chunk must be >= 1 or None, got {chunk}")
         return int(chunk)
 
-    def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState) -> Callable[[Tensor], Tensor]:
+    def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState,
+                blocks: np.ndarray | None = None) -> Callable[[Tensor], Tensor]:
         """The batched cost ``actions (P, N, H, A) -> (P, N)`` for the ``planners`` package.
 
         The planner hands over every candidate of every problem in one call per
         iteration; inside, the predictor runs either once per problem with that
         problem's history shared by its N candidates (CPU default), or in chunks of
-        ``rollout_chunk`` candidates that may span problems.
+        ``rollout_chunk`` candidates that may span problems. blocks: (P,) leading
+        action blocks of each problem's plan that count (``blocks_in_budget``); None = all.
+        The predictor rolls out only those (a rollout is causal, so the blocks it does
+        predict come out the same).
         """
         chunk = self._chunk()
         final_only = self.cost.reads_last_step_only
@@ -157,7 +161,8 @@ class LatentPlanningAgent:
             out = []
             for i in range(p):
                 hist = LatentState(history.slots[i:i + 1], history.proprio[i:i + 1])
-                pred = self.model.rollout(hist, hist_actions[i:i + 1], flat[i * n:(i + 1) * n], final_only=final_only)
+                ahead = flat[i * n:(i + 1) * n] if blocks is None else flat[i * n:(i + 1) * n, :int(blocks[i])]
+                pred = self.model.rollout(hist, hist_actions[i:i + 1], ahead, final_only=final_only)
                 target = LatentState(goal.slots[i:i + 1], goal.proprio[i:i + 1])  # broadcasts over n
                 out.append(self.cost.of_rollout(pred, target))
             return torch.cat(out)
@@ -168,8 +173,15 @@ class LatentPlanningAgent:
                 r1 = min(r0 + size, p * n)
                 problem = torch.arange(r0, r1, device=flat.device) // n
                 hist = LatentState(history.slots[problem], history.proprio[problem])
-                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1], final_only=final_only)
-                out.append(self.cost.of_rollout(pred, LatentState(goal.slots[problem], goal.proprio[problem])))
+                target = LatentState(goal.slots[problem], goal.proprio[problem])
+                if blocks is None:
+                    pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1], final_only=final_only)
+                    out.append(self.cost.of_rollout(pred, target))
+                    continue
+                steps = torch.as_tensor(blocks, device=flat.device)[problem]
+                longest = int(steps.max())
+                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1, :longest], final_only=False)
+                out.append(self.cost.of_rollout(pred, target, steps))
             return torch.cat(out)
 
         def cost(actions: Tensor) -> Tensor:
@@ -197,7 +209,9 @@ class LatentPlanningAgent:
                     # Ordinary copies: a gradient planner differentiates through the rollout, and
                     # autograd may not save tensors made in inference mode.
                     history, hist_actions, goal = history.clone(), hist_actions.clone(), goal.clone()
-                cost_fn = self.cost_fn(history, hist_actions, goal)
+                blocks = (blocks_in_budget(request.steps_left, proto.frameskip, proto.horizon)
+                          if self.cost.config.within_budget else None)
+                cost_fn = self.cost_fn(history, hist_actions, goal, blocks)
                 if self.proposal is not None and self.cost.config.proposal_weight > 0:
                     cost_fn = _near_proposal(cost_fn, init, self.cost.config.proposal_weight)
                 plan = planner.optimize(cost_fn, init,

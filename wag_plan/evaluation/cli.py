@@ -68,6 +68,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
                    help="score a candidate at its last predicted step (the published protocol) or at its best "
                         "one (min; success counts at any step); for the oracle too")
+    p.add_argument("--within-budget", action="store_true",
+                   help="score only the predicted blocks inside the episode's remaining env steps (matters "
+                        "with --execute-blocks < 5, where late plans reach past the budget); for the oracle too")
     p.add_argument("--out", type=Path, default=None,
                    help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
     p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
@@ -118,7 +121,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight,
-                              slot_weights=args.slot_weights),
+                              slot_weights=args.slot_weights, within_budget=args.within_budget),
         proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)

@@ -195,7 +195,11 @@ class LatentCostConfig:
     ``sum_s w_s MSE_s / n_slots``; None weighs them alike (the protocol's plain MSE). With
     a proposal policy, ``proposal_weight`` adds that weight times the mean squared distance
     of the candidate's z-scored actions from the policy's: a trust region that keeps the
-    search where the model was trained.
+    search where the model was trained. ``within_budget`` reads only the predicted blocks
+    that start inside the episode's remaining env steps (the last of them for "last"): a
+    replanning agent late in its episode is then not scored on what would happen after the
+    budget has run out. Whole plans of the protocol (50 steps, 2 plans of 25) always fit, so
+    it changes nothing there.
     """
 
     slot_weight: float = 1.0
@@ -203,6 +207,7 @@ class LatentCostConfig:
     cost_over: str = "last"
     proposal_weight: float = 0.0
     slot_weights: tuple[float, ...] | None = None  # any sequence is stored as a tuple of floats
+    within_budget: bool = False
 
     def __post_init__(self) -> None:
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
@@ -224,11 +229,13 @@ SLOT_WEIGHTS_HELP = ("one weight per slot inside the slot term, in the encoder's
 @dataclass(frozen=True)
 class OracleCostConfig:
     """State-distance cost of the oracle: the success metric's errors in units of its thresholds,
-    after the last simulated step (``cost_over="last"``) or at the best env step (``"min"``)."""
+    after the last simulated step (``cost_over="last"``) or at the best env step (``"min"``);
+    with ``within_budget``, only the env steps left in the episode's budget are simulated."""
 
     pos_scale_px: float = SUCCESS_POS_PX
     angle_scale_rad: float = SUCCESS_ANGLE_RAD
     cost_over: str = "last"
+    within_budget: bool = False
 
     def __post_init__(self) -> None:
         _check_cost_over(self.cost_over)

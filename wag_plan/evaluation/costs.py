@@ -45,15 +45,29 @@ class LatentCost:
         """Whether ``of_rollout`` reads nothing but the last step (so a rollout may skip the others)."""
         return self.config.cost_over == "last"
 
-    def of_rollout(self, predicted: LatentState, goal: LatentState) -> Tensor:
+    def of_rollout(self, predicted: LatentState, goal: LatentState, steps: Tensor | None = None) -> Tensor:
         """predicted: slots (B, H, S, D), proprio (B, H, 4); goal: one step, (B or 1, ...) -> (B,).
 
         The cost of the last predicted step, or of the best one with ``cost_over="min"``.
+        steps: (B,) int, how many leading steps of each row count (the rest lie past the
+        episode's budget); None = all of them.
         """
-        if self.reads_last_step_only:
+        if steps is None and self.reads_last_step_only:
             return self(predicted.take_time(-1), goal)
-        per_step = [self(predicted.take_time(t), goal) for t in range(predicted.slots.shape[1])]
-        return torch.stack(per_step, dim=-1).amin(dim=-1)
+        per_step = torch.stack([self(predicted.take_time(t), goal) for t in range(predicted.slots.shape[1])], dim=-1)
+        if steps is None:
+            return per_step.amin(dim=-1)
+        steps = steps.to(per_step.device).clamp(1, per_step.shape[-1])
+        if self.reads_last_step_only:
+            return per_step.gather(-1, (steps - 1)[:, None])[:, 0]
+        counted = torch.arange(per_step.shape[-1], device=per_step.device) < steps[:, None]
+        return per_step.masked_fill(~counted, float("inf")).amin(dim=-1)
+
+
+def blocks_in_budget(steps_left: np.ndarray, frameskip: int, horizon: int) -> np.ndarray:
+    """(n,) env steps left -> (n,) int64 action blocks of a plan that start inside the budget, in [1, horizon]."""
+    blocks = -(-np.asarray(steps_left, dtype=np.int64) // frameskip)  # ceil
+    return np.clip(blocks, 1, horizon)
 
 
 def state_cost(final_states: np.ndarray, goal_states: np.ndarray,

@@ -101,13 +101,20 @@ class OracleAgent:
             raise TypeError("the oracle needs a PrivilegedPlanRequest (the loop gives one to privileged agents)")
         snapshots = np.asarray(request.sim_state, dtype=np.float64)
         goals = np.asarray(request.true_goal_state, dtype=np.float64)
+        p = self.protocol
+        # Env steps simulated per problem: the whole plan, or (within_budget) what the budget has left.
+        steps = np.full(request.n, p.horizon * p.frameskip, dtype=np.int64)
+        if self.cost.within_budget:
+            steps = np.minimum(steps, np.maximum(np.asarray(request.steps_left, dtype=np.int64), 1))
 
         def cost_fn(actions: Tensor) -> Tensor:
-            costs = self.pool.costs(snapshots, goals, self._to_rel(actions.detach().cpu().double().numpy()),
-                                    self.cost)
+            rel = self._to_rel(actions.detach().cpu().double().numpy())  # (P, N, T, 2)
+            costs = np.empty(rel.shape[:2])
+            for length in np.unique(steps):
+                ix = np.flatnonzero(steps == length)
+                costs[ix] = self.pool.costs(snapshots[ix], goals[ix], rel[ix, :, :length], self.cost)
             return torch.as_tensor(costs, dtype=actions.dtype, device=actions.device)
 
-        p = self.protocol
         planner = self.planner_factory(plan_seed(self.seed, plan_index))
         if self.start_from is None:
             init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)

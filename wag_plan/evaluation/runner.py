@@ -127,9 +127,9 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         make_planner(opts.planner, budget, 0)  # fail now, not after the first seed, on a bad name
     if opts.model == "oracle":
         mean, std = _action_stats(bundle)
-        oracle_cost = OracleCostConfig(cost_over=opts.cost.cost_over)
+        oracle_cost = OracleCostConfig(cost_over=opts.cost.cost_over, within_budget=opts.cost.within_budget)
         header.update(model="oracle", observation="simulator (privileged baseline)",
-                      oracle_cost=dataclasses.asdict(oracle_cost),
+                      oracle_cost=_oracle_cost_header(oracle_cost),
                       oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
                                    "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the "
                                    + ("last step" if oracle_cost.cost_over == "last" else "best step")
@@ -152,13 +152,24 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
 
 
 def _cost_header(cost: LatentCostConfig) -> dict[str, Any]:
-    """The cost's settings as results record them; uniform slot weights are left out, so runs made
-    before per-slot weights existed keep their fingerprint (and resume)."""
+    """The cost's settings as results record them; uniform slot weights and an unset
+    ``within_budget`` are left out, so runs made before those existed keep their fingerprint
+    (and resume)."""
     entries = dataclasses.asdict(cost)
     if entries["slot_weights"] is None:
         del entries["slot_weights"]
     else:
         entries["slot_weights"] = list(entries["slot_weights"])
+    if not entries["within_budget"]:
+        del entries["within_budget"]
+    return entries
+
+
+def _oracle_cost_header(cost: OracleCostConfig) -> dict[str, Any]:
+    """As ``_cost_header``, for the oracle's cost."""
+    entries = dataclasses.asdict(cost)
+    if not entries["within_budget"]:
+        del entries["within_budget"]
     return entries
 
 

@@ -22,13 +22,13 @@ from wag_plan.model.masking import (BatchShard, CentralityMasker, MaskToken, NoM
 from wag_plan.model.memory_predictor import DirectFuturePredictor, MemoryPredictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, LossParts, Rollout, WindowBatch
-from wag_plan.model.tgnn import NeighbourMean, NodeGru, TemporalGnn, TransitionEncoder
+from wag_plan.model.tgnn import EdgeMlpGnn, NeighbourMean, NodeGru, TemporalGnn, TransitionEncoder
 from wag_plan.model.wag import WagPredictor
 
 __all__ = [
     "BatchShard", "CJepaConfig", "CJepaPredictor", "CentralityMasker", "CompleteGraph", "DirectFuturePredictor",
     "Graph", "KnnGraph", "LatentPredictor", "LoadedPredictor", "LossParts", "MaskToken", "MemoryPredictor",
-    "NeighbourMean", "NoMasker", "NodeGru", "NormStats", "PredictorConfig", "RandomMasker", "Rollout",
+    "EdgeMlpGnn", "NeighbourMean", "NoMasker", "NodeGru", "NormStats", "PredictorConfig", "RandomMasker", "Rollout",
     "TemporalDynamicsMasker", "TemporalGnn", "TransitionEncoder", "UniformIidGraph", "UniformSubsetGraph",
     "WagConfig", "WagPredictor", "WindowBatch", "build_predictor", "checkpoint_dict", "config_from_dict",
     "load_predictor",

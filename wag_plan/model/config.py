@@ -21,6 +21,7 @@ MaskScope = Literal["batch", "instance"]
 BeyondHorizon = Literal["memory", "slide"]
 AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
+MessageKind = Literal["node", "edge"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
 MASKING_KINDS: tuple[str, ...] = ("centrality", "temporal", "random", "none")
@@ -28,6 +29,7 @@ MASK_SCOPES: tuple[str, ...] = ("batch", "instance")
 BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
+MESSAGE_KINDS: tuple[str, ...] = ("node", "edge")
 
 # WagConfig fields that choose how the graph is built, not what weights the model has:
 # `train --init-from` may change them (e.g. fine-tune a K = 2 predictor with K = 5).
@@ -63,6 +65,10 @@ class WagConfig:
         set changes), "random", "none".
       mask_scope: "batch" (WaG_B, one mask for the whole batch) or "instance" (WaG_I).
       tgnn: learned message passing; off = a parameter-free neighbour mean.
+      messages: what the TGNN averages over a node's neighbours: "node" (their
+        features, then one nonlinearity: the paper's O(NKD + ND^2) layer) or
+        "edge" (not in the paper: a nonlinear message of receiver and sender, as
+        interaction networks compute, see tgnn.EdgeMlpGnn).
       memory_predictor: memory-driven future predictor; off = a direct readout
         of every future frame from the last history memory.
       beyond_horizon: how a rollout longer than T_p goes on: "memory" keeps
@@ -92,9 +98,11 @@ class WagConfig:
     # "graph": the action token reaches a node only if the latent graph picks it (the paper);
     # "all": plus a fixed action -> every node edge (see graph.ActionToAllGraph for why).
     action_edges: ActionEdges = "graph"
+    messages: MessageKind = "node"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
+        _check_choice("messages", self.messages, MESSAGE_KINDS)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)

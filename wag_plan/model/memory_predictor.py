@@ -16,13 +16,13 @@ import torch
 from torch import Tensor, nn
 
 from wag_plan.model.graph import GraphConstructor
-from wag_plan.model.tgnn import NeighbourMean, NodeGru, TemporalGnn
+from wag_plan.model.tgnn import MessagePassing, NodeGru
 
 
 class MemoryPredictor(nn.Module):
     """f_pred: rebuilds the graph on the memories at every future step and evolves them."""
 
-    def __init__(self, graph_constructor: GraphConstructor, message_passing: TemporalGnn | NeighbourMean,
+    def __init__(self, graph_constructor: GraphConstructor, message_passing: MessagePassing,
                  dim: int) -> None:
         super().__init__()
         self.graph_constructor = graph_constructor

@@ -36,12 +36,56 @@ class TemporalGnn(nn.Module):
         self.self_weight = nn.Linear(dim, width)
         self.neighbour_weight = nn.Linear(dim, width, bias=False)
 
+    def messages(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        """What the first n_receivers nodes hear: (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
+        adjacency = graph.adjacency()[..., :n_receivers, :]  # (batch, n_receivers, n_nodes)
+        return self.neighbour_weight(adjacency @ self.norm(nodes) / graph.n_neighbours)
+
     def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
+        own = self.self_weight(self.norm(nodes[..., :n_receivers, :]))
+        return F.gelu(own + self.messages(nodes, graph, n_receivers))
+
+
+class EdgeMlpGnn(nn.Module):
+    """Message passing whose messages are a nonlinear function of both endpoints (not in the paper).
+
+    e_ij = ReLU(W_recv LN(x_i) + W_send LN(x_j) + b)    (an edge MLP's hidden layer on [x_i, x_j])
+    a_i = (1/|N(i)|) sum_{j in N(i)} w_ij e_ij
+    out_i = GELU(W_self LN(x_i) + W_msg a_i)            (dim -> width, fed to the memory GRU)
+    TemporalGnn averages its neighbours' features *before* any nonlinearity, so
+    what a node hears cannot depend on how it stands relative to the sender
+    (the block's motion depends on where the agent touches it). Splitting the
+    edge layer into a receiver and a sender matmul costs one node-level matmul
+    each, not one per edge; only the ReLU runs per edge (GELU's erf there cost
+    more than the matmuls on a CPU).
+    """
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__()
+        self.out_dim = width
+        self.norm = nn.LayerNorm(dim)
+        self.receiver_weight = nn.Linear(dim, width)
+        self.sender_weight = nn.Linear(dim, width, bias=False)
+        self.self_weight = nn.Linear(dim, width)
+        self.message_weight = nn.Linear(width, width, bias=False)
+
+    def messages(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        """What the first n_receivers nodes hear: (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
         normed = self.norm(nodes)
-        adjacency = graph.adjacency()[..., :n_receivers, :]  # (batch, n_receivers, n_nodes)
-        gathered = adjacency @ normed / graph.n_neighbours
-        return F.gelu(self.self_weight(normed[..., :n_receivers, :]) + self.neighbour_weight(gathered))
+        receivers = self.receiver_weight(normed[..., :n_receivers, :])  # (batch, n_receivers, width)
+        senders = self.sender_weight(normed)  # (batch, n_nodes, width)
+        neighbours = graph.neighbours[..., :n_receivers, :]  # (batch, n_receivers, k)
+        batch, _, k = neighbours.shape
+        listed = torch.gather(senders, 1, neighbours.reshape(batch, -1, 1).expand(-1, -1, senders.shape[-1]))
+        edges = F.relu(receivers[..., None, :] + listed.view(batch, n_receivers, k, -1))  # (batch, n_recv, k, width)
+        weighted = (graph.weights[..., :n_receivers, :, None] * edges).sum(dim=-2)
+        return self.message_weight(weighted / graph.n_neighbours)
+
+    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
+        own = self.self_weight(self.norm(nodes[..., :n_receivers, :]))
+        return F.gelu(own + self.messages(nodes, graph, n_receivers))
 
 
 class NeighbourMean(nn.Module):
@@ -58,9 +102,14 @@ class NeighbourMean(nn.Module):
         return nodes[..., :n_receivers, :] + adjacency @ nodes / graph.n_neighbours
 
 
-def build_message_passing(tgnn: bool, dim: int, width: int) -> TemporalGnn | NeighbourMean:
-    """The TGNN, or its ablation."""
-    return TemporalGnn(dim, width) if tgnn else NeighbourMean(dim)
+MessagePassing = TemporalGnn | EdgeMlpGnn | NeighbourMean
+
+
+def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node") -> MessagePassing:
+    """The TGNN (node-feature messages, or per-edge ones with ``messages="edge"``), or its ablation."""
+    if not tgnn:
+        return NeighbourMean(dim)
+    return EdgeMlpGnn(dim, width) if messages == "edge" else TemporalGnn(dim, width)
 
 
 class NodeGru(nn.Module):
@@ -94,7 +143,7 @@ class NodeGru(nn.Module):
 class TransitionEncoder(nn.Module):
     """f_enc: H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) over the observed history (Eq. 4)."""
 
-    def __init__(self, message_passing: TemporalGnn | NeighbourMean, dim: int, n_memory: int) -> None:
+    def __init__(self, message_passing: MessagePassing, dim: int, n_memory: int) -> None:
         super().__init__()
         self.message_passing = message_passing
         self.memory_gru = NodeGru(message_passing.out_dim, dim)

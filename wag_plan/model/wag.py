@@ -41,7 +41,7 @@ class WagPredictor(LatentPredictor):
         self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges)
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
-        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width)
+        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages)
         self.encoder = TransitionEncoder(message_passing, dim, self.n_memory)
         if c.memory_predictor:
             self.future_predictor: MemoryPredictor | DirectFuturePredictor = MemoryPredictor(

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
-                                   CJepaConfig, WagConfig)
+                                   MESSAGE_KINDS, CJepaConfig, WagConfig)
 from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
@@ -23,7 +23,7 @@ _SHARED_MODEL_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "fr
                        "lambda_futu": "lambda_futu", "proprio_loss_weight": "proprio_loss_weight"}
 _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "masking": "masking",
               "mask_scope": "mask_scope", "beyond_horizon": "beyond_horizon",
-              "action_edges": "action_edges"}
+              "action_edges": "action_edges", "messages": "messages"}
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
@@ -94,6 +94,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--action-edges", choices=ACTION_EDGES,
                    help="wag only: graph = the action reaches nodes only through the latent graph (paper); "
                         "all = plus an action -> every node edge")
+    m.add_argument("--messages", choices=MESSAGE_KINDS,
+                   help="wag only: node = the TGNN averages its neighbours' features (paper); edge = a "
+                        "nonlinear message of receiver and sender on every edge (interaction networks)")
     m.add_argument("--no-tgnn", action="store_true", help="wag only: ablate the temporal GNN")
     m.add_argument("--no-memory-predictor", action="store_true", help="wag only: ablate the memory predictor")
     m.add_argument("--depth", type=int, help="cjepa only")
