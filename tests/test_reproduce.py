@@ -151,6 +151,21 @@ def test_counts_below_one_are_refused_up_front() -> None:
         ReproduceConfig(encoder_minutes=0)
 
 
+def test_edge_messages_reach_the_train_stage_and_the_default_keeps_its_arguments(tmp_path: Path) -> None:
+    import pytest
+
+    from wag_plan.reproduce import ReproduceConfig, pipeline_stages
+
+    def train_argv(cfg: ReproduceConfig) -> list[str]:
+        return next(stage.argv for stage in pipeline_stages(cfg, tmp_path) if stage.name == "train")
+
+    assert "--messages" not in train_argv(ReproduceConfig())  # the argv of runs made before the flag
+    edge = train_argv(ReproduceConfig(messages="edge"))
+    assert edge[edge.index("--messages") + 1] == "edge"
+    with pytest.raises(ValueError, match="--predictor wag only"):
+        ReproduceConfig(messages="edge", predictor="cjepa")
+
+
 def test_a_failed_call_keeps_its_wall_time_in_the_stage_total(tmp_path: Path) -> None:
     import pytest
 

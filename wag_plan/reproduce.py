@@ -46,7 +46,7 @@ from typing import Any
 
 from wag_plan.atomic_io import write_json_atomic
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
-from wag_plan.model.config import MASKING_KINDS
+from wag_plan.model.config import MASKING_KINDS, MESSAGE_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
@@ -92,6 +92,10 @@ class ReproduceConfig:
     masking: str = "none"
     lr_schedule: str = "cosine"
     lr_final: float = 0.05
+    # The paper's TGNN messages ("node"); "edge" = EdgeMlpGnn (README, World model, "Messages that
+    # depend on both ends"). Passed to the train stage only when not the default, so that runs made
+    # before the flag existed keep their stage settings (and resume).
+    messages: str = "node"
     # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block; a
     # wider, deeper MLP trained longer than the first policy's 512 x 2 for 10 epochs, whose val loss
     # it beat from epoch 4 on (README, Planners beyond the published CEM).
@@ -129,6 +133,9 @@ class ReproduceConfig:
                              f"and {self.predictor_minutes}")
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
+        if self.messages not in MESSAGE_KINDS or (self.messages != "node" and self.predictor != "wag"):
+            raise ValueError(f"--messages is one of {MESSAGE_KINDS} and applies to --predictor wag only; got "
+                             f"{self.messages!r} with --predictor {self.predictor}")
 
 
 class StageFailed(RuntimeError):
@@ -241,7 +248,8 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--lambda-mask", str(cfg.lambda_mask), "--no-progress",
                         "--lr-schedule", cfg.lr_schedule, "--lr-final", str(cfg.lr_final),
                         *(["--action-edges", cfg.action_edges, "--masking", cfg.masking]
-                          if cfg.predictor == "wag" else [])],
+                          if cfg.predictor == "wag" else []),
+                        *(["--messages", cfg.messages] if cfg.messages != "node" else [])],
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
                                  "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
@@ -494,6 +502,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weight of the masked-state loss (paper: 1.0)")
     p.add_argument("--masking", choices=MASKING_KINDS, default=defaults.masking,
                    help="WaG's history masking in training (paper: centrality)")
+    p.add_argument("--messages", choices=MESSAGE_KINDS, default=defaults.messages,
+                   help="WaG's TGNN messages: node (paper) or edge (a message of receiver and sender)")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
                    help="the predictor's learning-rate schedule (paper: constant)")
     p.add_argument("--lr-final", type=float, default=defaults.lr_final,
@@ -543,7 +553,8 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           masking=args.masking, lr_schedule=args.lr_schedule, lr_final=args.lr_final,
+                           masking=args.masking, messages=args.messages, lr_schedule=args.lr_schedule,
+                           lr_final=args.lr_final,
                            proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
                            proposal_hidden_layers=args.proposal_hidden_layers,
                            proposal_horizon_conditioned=args.proposal_horizon_conditioned,
