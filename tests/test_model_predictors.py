@@ -241,6 +241,8 @@ def test_edge_messages_sum_over_the_listed_neighbours_with_their_weights() -> No
 def test_edge_messages_are_checked_and_saved_in_the_config(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="messages must be one of"):
         WagConfig(messages="pairs")
+    with pytest.raises(ValueError, match="--no-tgnn"):
+        WagConfig(messages="edge", tgnn=False)
     cfg = WagConfig(**TINY_WAG, messages="edge")
     torch.manual_seed(0)
     path = tmp_path / "edge.pt"

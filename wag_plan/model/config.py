@@ -121,6 +121,9 @@ class WagConfig:
         if self.graph == "none" and self.masking in ("centrality", "temporal"):
             raise ValueError(f"masking={self.masking!r} scores nodes on the latent graph, but graph='none' "
                              "has none; use masking='random' or 'none' for the w/o-graph ablation")
+        if self.messages == "edge" and not self.tgnn:
+            raise ValueError("messages='edge' chooses the TGNN's messages, but tgnn=False ablates the TGNN; "
+                             "drop one of --messages edge and --no-tgnn")
         if min(self.lambda_mask, self.lambda_futu, self.proprio_loss_weight) < 0:
             raise ValueError("loss weights must be >= 0")
 
