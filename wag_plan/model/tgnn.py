@@ -19,40 +19,58 @@ from torch import Tensor, nn
 from wag_plan.model.graph import Graph
 
 
-class TemporalGnn(nn.Module):
-    """One round of learned message passing on a step's graph (TGNN_theta_g), GraphSAGE-style.
+class _LearnedMessagePassing(nn.Module):
+    """out_i = GELU(W_self LN(x_i) + m_i) for the first n_receivers nodes (dim -> width, fed to the
+    memory GRU), where m_i, what node i hears from its neighbours, is the subclass's ``_heard``.
+    The GRU's input gates are the second layer of this MLP, so the TGNN ends in its hidden width
+    rather than projecting back to dim first (one matmul fewer per node and step, which the
+    planning latency budget needs). Subclasses create ``self_weight`` (dim -> width) themselves,
+    where their weights were always drawn in that order, so a seed gives the weights it gave."""
 
-    a_i = (1/|N(i)|) sum_{j in N(i)} w_ij LN(x_j)   (cosine-weighted neighbour mean)
-    out_i = GELU(W_self LN(x_i) + W_nbr a_i + b)     (dim -> width, fed to the memory GRU)
-    The GRU's input gates are the second layer of this MLP, so the TGNN ends
-    in its hidden width rather than projecting back to dim first (one matmul
-    fewer per node and step, which the planning latency budget needs).
-    """
+    self_weight: nn.Linear
 
     def __init__(self, dim: int, width: int) -> None:
         super().__init__()
         self.out_dim = width
         self.norm = nn.LayerNorm(dim)
-        self.self_weight = nn.Linear(dim, width)
-        self.neighbour_weight = nn.Linear(dim, width, bias=False)
+
+    def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        """normed: LN(nodes), (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
+        raise NotImplementedError
 
     def messages(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """What the first n_receivers nodes hear: (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
-        adjacency = graph.adjacency()[..., :n_receivers, :]  # (batch, n_receivers, n_nodes)
-        return self.neighbour_weight(adjacency @ self.norm(nodes) / graph.n_neighbours)
+        return self._heard(self.norm(nodes), graph, n_receivers)
 
     def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
-        own = self.self_weight(self.norm(nodes[..., :n_receivers, :]))
-        return F.gelu(own + self.messages(nodes, graph, n_receivers))
+        normed = self.norm(nodes)
+        return F.gelu(self.self_weight(normed[..., :n_receivers, :]) + self._heard(normed, graph, n_receivers))
 
 
-class EdgeMlpGnn(nn.Module):
+class TemporalGnn(_LearnedMessagePassing):
+    """One round of learned message passing on a step's graph (TGNN_theta_g), GraphSAGE-style.
+
+    a_i = (1/|N(i)|) sum_{j in N(i)} w_ij LN(x_j)   (cosine-weighted neighbour mean)
+    out_i = GELU(W_self LN(x_i) + W_nbr a_i + b)
+    """
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__(dim, width)
+        self.self_weight = nn.Linear(dim, width)
+        self.neighbour_weight = nn.Linear(dim, width, bias=False)
+
+    def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        adjacency = graph.adjacency()[..., :n_receivers, :]  # (batch, n_receivers, n_nodes)
+        return self.neighbour_weight(adjacency @ normed / graph.n_neighbours)
+
+
+class EdgeMlpGnn(_LearnedMessagePassing):
     """Message passing whose messages are a nonlinear function of both endpoints (not in the paper).
 
     e_ij = ReLU(W_recv LN(x_i) + W_send LN(x_j) + b)    (an edge MLP's hidden layer on [x_i, x_j])
     a_i = (1/|N(i)|) sum_{j in N(i)} w_ij e_ij
-    out_i = GELU(W_self LN(x_i) + W_msg a_i)            (dim -> width, fed to the memory GRU)
+    out_i = GELU(W_self LN(x_i) + W_msg a_i)
     TemporalGnn averages its neighbours' features *before* any nonlinearity, so
     what a node hears cannot depend on how it stands relative to the sender
     (the block's motion depends on where the agent touches it). Splitting the
@@ -62,17 +80,13 @@ class EdgeMlpGnn(nn.Module):
     """
 
     def __init__(self, dim: int, width: int) -> None:
-        super().__init__()
-        self.out_dim = width
-        self.norm = nn.LayerNorm(dim)
+        super().__init__(dim, width)
         self.receiver_weight = nn.Linear(dim, width)
         self.sender_weight = nn.Linear(dim, width, bias=False)
         self.self_weight = nn.Linear(dim, width)
         self.message_weight = nn.Linear(width, width, bias=False)
 
-    def messages(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
-        """What the first n_receivers nodes hear: (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
-        normed = self.norm(nodes)
+    def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         receivers = self.receiver_weight(normed[..., :n_receivers, :])  # (batch, n_receivers, width)
         senders = self.sender_weight(normed)  # (batch, n_nodes, width)
         neighbours = graph.neighbours[..., :n_receivers, :]  # (batch, n_receivers, k)
@@ -81,11 +95,6 @@ class EdgeMlpGnn(nn.Module):
         edges = F.relu(receivers[..., None, :] + listed.view(batch, n_receivers, k, -1))  # (batch, n_recv, k, width)
         weighted = (graph.weights[..., :n_receivers, :, None] * edges).sum(dim=-2)
         return self.message_weight(weighted / graph.n_neighbours)
-
-    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
-        """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
-        own = self.self_weight(self.norm(nodes[..., :n_receivers, :]))
-        return F.gelu(own + self.messages(nodes, graph, n_receivers))
 
 
 class NeighbourMean(nn.Module):
