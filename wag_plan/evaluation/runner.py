@@ -129,7 +129,7 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         mean, std = _action_stats(bundle)
         oracle_cost = OracleCostConfig(cost_over=opts.cost.cost_over, within_budget=opts.cost.within_budget)
         header.update(model="oracle", observation="simulator (privileged baseline)",
-                      oracle_cost=_oracle_cost_header(oracle_cost),
+                      oracle_cost=_cost_header(oracle_cost),
                       oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
                                    "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the "
                                    + ("last step" if oracle_cost.cost_over == "last" else "best step")
@@ -151,23 +151,16 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
     return agent, header, digests
 
 
-def _cost_header(cost: LatentCostConfig) -> dict[str, Any]:
-    """The cost's settings as results record them; uniform slot weights and an unset
+def _cost_header(cost: LatentCostConfig | OracleCostConfig) -> dict[str, Any]:
+    """A cost's settings as results record them; uniform slot weights and an unset
     ``within_budget`` are left out, so runs made before those existed keep their fingerprint
     (and resume)."""
     entries = dataclasses.asdict(cost)
-    if entries["slot_weights"] is None:
-        del entries["slot_weights"]
-    else:
-        entries["slot_weights"] = list(entries["slot_weights"])
-    if not entries["within_budget"]:
-        del entries["within_budget"]
-    return entries
-
-
-def _oracle_cost_header(cost: OracleCostConfig) -> dict[str, Any]:
-    """As ``_cost_header``, for the oracle's cost."""
-    entries = dataclasses.asdict(cost)
+    if "slot_weights" in entries:  # the latent cost's only
+        if entries["slot_weights"] is None:
+            del entries["slot_weights"]
+        else:
+            entries["slot_weights"] = list(entries["slot_weights"])
     if not entries["within_budget"]:
         del entries["within_budget"]
     return entries
