@@ -7,7 +7,7 @@ Modules: ``config`` (all protocol defaults), ``episodes`` (start/goal sampling, 
 episode bundle, goal replay), ``protocol`` (the agent / world-model interfaces),
 ``loop`` (lockstep episodes with a guarded env), ``agents`` (noop, random, latent
 CEM), ``oracle`` (the simulator as the model), ``latent_model`` (encoder +
-predictor adapter), ``costs``, ``report``, ``store`` (resume), ``video``, ``cli``.
+predictor adapter), ``ensemble`` (several predictors, their mean cost), ``costs``, ``report``, ``store`` (resume), ``video``, ``cli``.
 """
 
 from wag_plan.evaluation.config import (LatentCostConfig, OracleCostConfig, PlannerConfig, ProtocolConfig,

@@ -142,6 +142,18 @@ class LatentPlanningAgent:
             raise ValueError(f"rollout_chunk must be >= 1 or None, got {chunk}")
         return int(chunk)
 
+    def _rollout_cost(self, history: LatentState, history_actions: Tensor, candidates: Tensor, goal: LatentState,
+                      final_only: bool, steps: Tensor | None = None) -> Tensor:
+        """The latent cost (B,) of the rollout of ``candidates`` (B, H, A); for an ensemble of predictors
+        (``member_rollouts``, see evaluation.ensemble) the mean of every member's cost."""
+        member_rollouts = getattr(self.model, "member_rollouts", None)
+        if member_rollouts is None:
+            predicted = self.model.rollout(history, history_actions, candidates, final_only=final_only)
+            return self.cost.of_rollout(predicted, goal, steps)
+        costs = [self.cost.of_rollout(pred, goal, steps)
+                 for pred in member_rollouts(history, history_actions, candidates, final_only=final_only)]
+        return torch.stack(costs).mean(dim=0)
+
     def cost_fn(self, history: LatentState, hist_actions: Tensor, goal: LatentState,
                 blocks: np.ndarray | None = None) -> Callable[[Tensor], Tensor]:
         """The batched cost ``actions (P, N, H, A) -> (P, N)`` for the ``planners`` package.
@@ -162,9 +174,8 @@ class LatentPlanningAgent:
             for i in range(p):
                 hist = LatentState(history.slots[i:i + 1], history.proprio[i:i + 1])
                 ahead = flat[i * n:(i + 1) * n] if blocks is None else flat[i * n:(i + 1) * n, :int(blocks[i])]
-                pred = self.model.rollout(hist, hist_actions[i:i + 1], ahead, final_only=final_only)
                 target = LatentState(goal.slots[i:i + 1], goal.proprio[i:i + 1])  # broadcasts over n
-                out.append(self.cost.of_rollout(pred, target))
+                out.append(self._rollout_cost(hist, hist_actions[i:i + 1], ahead, target, final_only))
             return torch.cat(out)
 
         def chunked(flat: Tensor, p: int, n: int, size: int) -> Tensor:
@@ -175,13 +186,12 @@ class LatentPlanningAgent:
                 hist = LatentState(history.slots[problem], history.proprio[problem])
                 target = LatentState(goal.slots[problem], goal.proprio[problem])
                 if blocks is None:
-                    pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1], final_only=final_only)
-                    out.append(self.cost.of_rollout(pred, target))
+                    out.append(self._rollout_cost(hist, hist_actions[problem], flat[r0:r1], target, final_only))
                     continue
                 steps = torch.as_tensor(blocks, device=flat.device)[problem]
                 longest = int(steps.max())
-                pred = self.model.rollout(hist, hist_actions[problem], flat[r0:r1, :longest], final_only=False)
-                out.append(self.cost.of_rollout(pred, target, steps))
+                out.append(self._rollout_cost(hist, hist_actions[problem], flat[r0:r1, :longest], target, False,
+                                              steps))
             return torch.cat(out)
 
         def cost(actions: Tensor) -> Tensor:

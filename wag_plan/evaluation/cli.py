@@ -71,6 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--within-budget", action="store_true",
                    help="score only the predicted blocks inside the episode's remaining env steps (matters "
                         "with --execute-blocks < 5, where late plans reach past the budget); for the oracle too")
+    p.add_argument("--ensemble", type=Path, nargs="+", default=(), metavar="PREDICTOR_PT",
+                   help="more predictors of --model's kind, trained on the checkpoint encoder's slots (e.g. another "
+                        "seed's `wag-plan train` best.pt): a plan's cost is the mean of every predictor's latent "
+                        "cost, the checkpoint's included, so plans the models disagree on cost more")
     p.add_argument("--out", type=Path, default=None,
                    help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
     p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
@@ -124,7 +128,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                               slot_weights=args.slot_weights, within_budget=args.within_budget),
         proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
-        resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision)
+        resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision,
+        ensemble=tuple(args.ensemble))
     evaluate(opts)
     return 0
 

@@ -148,6 +148,8 @@ class LatentWorldModel(Protocol):
     history_len / frameskip / action_dim: what the predictor was trained with (T_h, f, 2 f).
     observes_state: the encoder reads states rather than pixels (the upper-bound ablation).
     device: where tensors live.
+    A model may also offer ``member_rollouts`` (same arguments, a list of predictions): the latent
+    agent then scores each and averages the costs (``evaluation.ensemble.EnsembleModel``).
     """
 
     history_len: int

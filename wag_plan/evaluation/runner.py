@@ -18,6 +18,7 @@ from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, 
                                         PlannerConfig, ProposalQueryConfig, ProtocolConfig, RuntimeConfig,
                                         default_budget)
 from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.ensemble import load_ensemble
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
 from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
                                               load_latent_model, load_proposal_for)
@@ -59,6 +60,9 @@ class EvaluateOptions:
     # The world model's rollouts in float32 (default) or bfloat16 (~1.5x faster on CPUs with AMX;
     # the predictions differ slightly, so it is part of what a result is, unlike RuntimeConfig).
     rollout_precision: str = "float32"
+    # More predictors (.pt files trained on the checkpoint's encoder's slots): the latent cost
+    # becomes the mean over the checkpoint's predictor and these (evaluation.ensemble).
+    ensemble: tuple[Path, ...] = ()
     resume: bool = True
     progress: bool = True
 
@@ -71,6 +75,9 @@ class EvaluateOptions:
             raise ValueError("give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds repeat: {self.seeds}")
+        if self.ensemble and (self.model == "oracle" or self.planner in MODEL_FREE_PLANNERS):
+            raise ValueError(f"--ensemble averages the latent cost of several predictors, but --model {self.model} "
+                             f"--planner {self.planner} scores no plan with a latent model; drop --ensemble")
         if self.rollout_precision not in ROLLOUT_PRECISIONS:
             raise ValueError(f"unknown rollout precision {self.rollout_precision!r}; choose one of "
                              f"{', '.join(ROLLOUT_PRECISIONS)}")
@@ -185,6 +192,12 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     header.update(model=model_name, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
                   cost=_cost_header(opts.cost), rollout_precision=opts.rollout_precision,
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
+    if opts.ensemble:
+        model = load_ensemble(model, opts.ensemble, model_name, device, getattr(torch, opts.rollout_precision))
+        # Listed only when given, so the fingerprints of single-model results stay as they were.
+        header.update(ensemble={"predictors": [PREDICTOR_FILES[model_name], *map(str, opts.ensemble)],
+                                "cost": "the mean of the members' latent costs"})
+        digests.update({f"ensemble_{i}": file_digest(Path(p)) for i, p in enumerate(opts.ensemble, start=1)})
     proposal = None
     if opts.planner in PROPOSAL_PLANNERS:
         proposal = load_proposal_for(root, model, protocol, device, opts.proposal_query)
@@ -201,6 +214,10 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
 def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     """Run (or resume) the evaluation; print the table; write ``OUT/results.json``. Returns the summary."""
     t0 = time.perf_counter()
+    if opts.ensemble and opts.planner == "policy":
+        # (check-exploitation does rank the policy's neighbours with the ensemble's cost.)
+        raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --ensemble "
+                         "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
     protocol = opts.protocol
     bundle_path = _bundle_path(opts)
     bundle = load_bundle(bundle_path)
