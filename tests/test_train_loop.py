@@ -7,18 +7,19 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from test_train_data import FAKE_HASH, make_fake_dataset
 from wag_plan.cli import main
-from wag_plan.model import WagConfig, load_predictor
+from wag_plan.model import CJepaConfig, WagConfig, load_predictor
 from wag_plan.model.checkpoint import build_predictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.data import SplitWindows, open_slot_cache
 from wag_plan.training.distributed import Distributed
-from wag_plan.training.loop import TrainOptions, evaluate, train
+from wag_plan.training.loop import TrainOptions, evaluate, rollout_loss, train
 
 TINY = WagConfig(mlp_width=32)
 TINY_FLAGS = ["--mlp-width", "32", "--no-progress", "--device", "cpu"]
@@ -181,11 +182,20 @@ def test_val_rollout_is_the_unmasked_planner_rollout(data_dir: Path) -> None:
     ctx = Distributed(0, 1, torch.device("cpu"))
     torch.manual_seed(0)
     unmasked = build_predictor(WagConfig(mlp_width=32, masking="none"))
+    # Nothing masked: the training step's L_futu is the planner's rollout loss, so validation reuses it.
+    assert unmasked.future_loss_is_rollout_loss
+    window = val.batch(np.arange(32))
+    with torch.no_grad():
+        assert float(rollout_loss(unmasked, window)) == pytest.approx(float(unmasked(window).futu), rel=1e-6)
     total, mask, futu, rollout = evaluate(unmasked, val, 32, ctx, seed=0)
-    assert rollout == pytest.approx(futu, rel=1e-5)  # nothing masked: the training loss is the rollout's
+    assert rollout == futu
     torch.manual_seed(0)
     masked = build_predictor(TINY)  # centrality masking hides one slot of the history
+    assert not masked.future_loss_is_rollout_loss
     assert abs(evaluate(masked, val, 32, ctx, seed=0)[3] - evaluate(masked, val, 32, ctx, seed=0)[2]) > 1e-4
+    # Random graphs are drawn anew by each call, so the two losses differ there too.
+    assert not build_predictor(WagConfig(mlp_width=32, masking="none", graph="uniform-iid")).future_loss_is_rollout_loss
+    assert not build_predictor(CJepaConfig(depth=1, n_heads=4, mlp_width=32)).future_loss_is_rollout_loss
 
 
 def test_log_has_the_rollout_column(data_dir: Path, tmp_path: Path) -> None:

@@ -165,6 +165,12 @@ class LatentPredictor(nn.Module):
         """Frames one ``predict_chunk`` call may cover (None: any number)."""
         return self.config.pred_len
 
+    @property
+    def future_loss_is_rollout_loss(self) -> bool:
+        """Whether the training step's L_futu is the loss of the plain ``rollout`` over the window
+        (nothing masked, no random graph), so validation need not run the rollout again."""
+        return False
+
     def predict_chunk(self, history_slots: Tensor, history_proprio: Tensor, history_actions: Tensor,
                       next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         """Same inputs as ``rollout`` (next_actions: (B, steps, 10), steps <= max_chunk).

@@ -59,6 +59,12 @@ class WagPredictor(LatentPredictor):
             return None
         return self.config.pred_len
 
+    @property
+    def future_loss_is_rollout_loss(self) -> bool:
+        # Unmasked history and deterministic graphs: forward's T_p future frames are then the rollout's
+        # (one chunk of T_p either way; the same memories, up to float rounding of batch shapes).
+        return self.config.masking == "none" and self.config.graph in ("knn", "none")
+
     def read_out(self, memories: Tensor) -> tuple[Tensor, Tensor]:
         """memories: (batch, steps, n_memory, dim) -> slots (batch, steps, n_slots, dim), proprio (batch, steps, 4)."""
         n_slots = self.config.n_slots

@@ -155,8 +155,9 @@ def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx
             shard = ctx.shard(len(ids), seeded_generator(_TAG_VALIDATION, seed, index))
             window = windows.batch(ids[lo:hi]).to(ctx.device)
             parts = model(window, shard)
+            rollout = parts.futu if model.future_loss_is_rollout_loss else rollout_loss(model, window)
             n = hi - lo
-            sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n, rollout_loss(model, window) * n,
+            sums += torch.stack([parts.total * n, parts.mask * n, parts.futu * n, rollout * n,
                                  torch.tensor(float(n), device=ctx.device)]).to(sums)
     return _sum_losses(ctx, sums)
 
