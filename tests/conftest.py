@@ -7,6 +7,8 @@ from collections.abc import Iterator
 import pytest
 import torch
 
+from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+
 
 @pytest.fixture
 def one_torch_thread() -> Iterator[None]:
@@ -15,3 +17,11 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A tiny scripted-push dataset (1 train, 2 val episodes of 50 steps) for the evaluation tests;
+    a module defining its own ``dataset`` uses that instead."""
+    return write_scripted_dataset(tmp_path_factory.mktemp("data"),
+                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))

@@ -19,18 +19,11 @@ from wag_plan.evaluation.ensemble import EnsembleModel, load_ensemble
 from wag_plan.evaluation.latent_model import EncoderPredictorModel, load_latent_model
 from wag_plan.evaluation.protocol import LatentState
 from wag_plan.evaluation.runner import EvaluateOptions
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
 from wag_plan.evaluation.testing import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
         "--threads", "1", "--no-progress"]
 CPU = torch.device("cpu")
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return write_scripted_dataset(tmp_path_factory.mktemp("data"),
-                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))
 
 
 @pytest.fixture(scope="module")
