@@ -20,14 +20,14 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from wag_plan.evaluation.latent_model import EncoderPredictorModel
+from wag_plan.evaluation.latent_model import EncoderPredictorModel, load_predictor_for
 from wag_plan.evaluation.protocol import LatentState
+from wag_plan.model.normalization import NormStats
 
 
 class _Member:
@@ -35,7 +35,7 @@ class _Member:
 
     ``convert`` False when its statistics are the first member's (nothing to convert, exactly)."""
 
-    def __init__(self, model: EncoderPredictorModel, space: Any) -> None:
+    def __init__(self, model: EncoderPredictorModel, space: NormStats) -> None:
         self.model, self.space = model, space
         self.convert = model.stats.to_dict() != space.to_dict()
 
@@ -124,21 +124,12 @@ def load_ensemble(first: EncoderPredictorModel, predictor_paths: Sequence[str | 
                   model: str, device: torch.device, rollout_dtype: torch.dtype = torch.float32) -> EnsembleModel:
     """``first`` (a checkpoint's encoder + predictor) and the predictors at ``predictor_paths``, each
     checked to be a ``model`` predictor trained on the slots of ``first``'s encoder."""
-    from wag_plan.model import load_predictor
-
     members = [first]
     for path in map(Path, predictor_paths):
         if not path.is_file():
             raise FileNotFoundError(f"--ensemble predictor not found: {path} (give predictor .pt files, e.g. a "
                                     "`wag-plan train` run's best.pt)")
-        loaded = load_predictor(path, device=device)
-        kind = loaded.raw.get("config", {}).get("predictor")
-        if kind != model:
-            raise ValueError(f"--ensemble {path} holds a {kind!r} predictor, but --model is {model!r}")
-        if loaded.encoder_hash != first.encoder.encoder_hash():
-            raise ValueError(f"--ensemble {path} was trained on the slots of encoder {loaded.encoder_hash}, the "
-                             f"checkpoint's encoder is {first.encoder.encoder_hash()}; its latents would be another "
-                             "space's: train it on a slot cache of this encoder")
+        loaded = load_predictor_for(path, model, first.encoder, device)
         members.append(EncoderPredictorModel(first.encoder, loaded.predictor, loaded.stats, device,
                                              first.encode_chunk, rollout_dtype))
     return EnsembleModel(members)

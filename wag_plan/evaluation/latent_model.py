@@ -136,7 +136,6 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
                       encode_chunk: int = 512, rollout_dtype: torch.dtype = torch.float32) -> EncoderPredictorModel:
     """Encoder + ``model`` predictor from ``checkpoint_dir``, checked to belong together."""
     from wag_plan.encoders import load_encoder
-    from wag_plan.model import load_predictor
 
     if model not in PREDICTOR_FILES:
         raise ValueError(f"unknown model {model!r}; latent models are {sorted(PREDICTOR_FILES)}")
@@ -144,14 +143,25 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
     if not root.is_dir():
         raise FileNotFoundError(f"checkpoint directory not found: {root}")
     encoder = load_encoder(_require(root / ENCODER_FILE, "the object encoder"), device=device)
-    loaded = load_predictor(_require(root / PREDICTOR_FILES[model], f"the {model} predictor"), device=device)
+    loaded = load_predictor_for(_require(root / PREDICTOR_FILES[model], f"the {model} predictor"), model, encoder,
+                                device)
+    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk, rollout_dtype)
+
+
+def load_predictor_for(path: Path, model: str, encoder: Any, device: torch.device) -> Any:
+    """The ``model`` ("wag" | "cjepa") predictor at ``path`` (a ``LoadedPredictor``), refused unless it
+    is of that kind and was trained on the slots of ``encoder``."""
+    from wag_plan.model import load_predictor
+
+    loaded = load_predictor(path, device=device)
     kind = loaded.raw.get("config", {}).get("predictor")
     if kind != model:
-        raise ValueError(f"{root / PREDICTOR_FILES[model]} holds a {kind!r} predictor, expected {model!r}")
+        raise ValueError(f"{path} holds a {kind!r} predictor, expected {model!r}")
     if loaded.encoder_hash != encoder.encoder_hash():
-        raise ValueError(f"mismatched checkpoint: {PREDICTOR_FILES[model]} was trained on the slots of encoder "
-                         f"{loaded.encoder_hash}, but {ENCODER_FILE} is encoder {encoder.encoder_hash()}")
-    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk, rollout_dtype)
+        raise ValueError(f"mismatched checkpoint: {path} was trained on the slots of encoder {loaded.encoder_hash}, "
+                         f"but the checkpoint's {ENCODER_FILE} is encoder {encoder.encoder_hash()}; its latents "
+                         "would be another space's")
+    return loaded
 
 
 class PolicyProposal:

@@ -180,8 +180,8 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     protocol = opts.protocol
     header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
-    model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk,
-                              getattr(torch, opts.rollout_precision))
+    rollout_dtype = getattr(torch, opts.rollout_precision)
+    model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk, rollout_dtype)
     encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
     if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
         raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
@@ -193,7 +193,7 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
                   cost=_cost_header(opts.cost), rollout_precision=opts.rollout_precision,
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     if opts.ensemble:
-        model = load_ensemble(model, opts.ensemble, model_name, device, getattr(torch, opts.rollout_precision))
+        model = load_ensemble(model, opts.ensemble, model_name, device, rollout_dtype)
         # Listed only when given, so the fingerprints of single-model results stay as they were.
         header.update(ensemble={"predictors": [PREDICTOR_FILES[model_name], *map(str, opts.ensemble)],
                                 "cost": "the mean of the members' latent costs"})
