@@ -4,6 +4,7 @@ dataset, and `train --extra-data / --extra-repeat / --init-from`."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,14 +99,14 @@ def test_mixed_windows_repeat_the_extra_set_and_keep_the_batch_order(two_dataset
 
 def _options(main_dir: Path, out: Path, **kw: object) -> TrainOptions:
     return TrainOptions(data_dir=main_dir, out_dir=out, model=WagConfig(mlp_width=32, pred_len=5),
-                        train=TrainConfig(epochs=1, batch_size=32, **kw.pop("train", {})), device="cpu",
+                        train=TrainConfig(**{"epochs": 1, "batch_size": 32, **kw.pop("train", {})}), device="cpu",
                         progress=False, **kw)
 
 
 def test_extra_data_joins_the_epoch_and_is_reported_apart(two_datasets: tuple[Path, Path], tmp_path: Path) -> None:
     main_dir, extra_dir = two_datasets
     plain = train(_options(main_dir, tmp_path / "plain"))
-    mixed = train(_options(main_dir, tmp_path / "mixed", extra_data=extra_dir, extra_repeat=2))
+    mixed = train(_options(main_dir, tmp_path / "mixed", extra_data=(extra_dir,), extra_repeat=2))
     log = json.loads((tmp_path / "mixed" / "log.json").read_text())
     n_main, n_extra = len(_windows(main_dir, main_dir)), len(_windows(extra_dir, main_dir))
     assert log["data"]["train_windows"] == n_main and log["data"]["extra_windows"] == 2 * n_extra
@@ -115,12 +116,67 @@ def test_extra_data_joins_the_epoch_and_is_reported_apart(two_datasets: tuple[Pa
     assert (tmp_path / "plain" / "log.csv").read_text().splitlines()[0].endswith(",best")
     # Resuming with other extra data is refused: the epochs so far saw these windows.
     with pytest.raises(ValueError, match="extra_repeat"):
-        train(_options(main_dir, tmp_path / "mixed", extra_data=extra_dir, extra_repeat=1, resume=True))
+        train(_options(main_dir, tmp_path / "mixed", extra_data=(extra_dir,), extra_repeat=1, resume=True))
     with pytest.raises(FileNotFoundError, match="meta.json not found"):
-        train(_options(main_dir, tmp_path / "bad", extra_data=tmp_path / "plain"))  # a run, not a dataset
+        train(_options(main_dir, tmp_path / "bad", extra_data=(tmp_path / "plain",)))  # a run, not a dataset
     other_encoder = make_fake_dataset(tmp_path / "other", train_episodes=2, encoder_hash="f" * 16)
     with pytest.raises(ValueError, match="no slot cache"):
-        train(_options(main_dir, tmp_path / "bad", extra_data=other_encoder))
+        train(_options(main_dir, tmp_path / "bad", extra_data=(other_encoder,)))
+
+
+def test_several_extra_datasets_join_the_epoch_once_each(two_datasets: tuple[Path, Path], tmp_path: Path) -> None:
+    main_dir, extra_dir = two_datasets
+    second = make_fake_dataset(tmp_path / "second", train_episodes=3, seed=2)
+    train(_options(main_dir, tmp_path / "two", extra_data=(extra_dir, second), extra_repeat=2))
+    log = json.loads((tmp_path / "two" / "log.json").read_text())
+    n_extra, n_second = len(_windows(extra_dir, main_dir)), len(_windows(second, main_dir))
+    assert log["data"]["extra_windows"] == 2 * (n_extra + n_second)
+    assert log["data"]["extra_data"] == [str(extra_dir), str(second)]
+    assert np.isfinite(log["epochs"][0]["val_extra_rollout"])
+    with pytest.raises(ValueError, match="names a directory twice"):
+        train(_options(main_dir, tmp_path / "dup", extra_data=(extra_dir, second, extra_dir)))
+    # A resume must name the same datasets in the same order.
+    with pytest.raises(ValueError, match="extra_data"):
+        train(_options(main_dir, tmp_path / "two", extra_data=(second, extra_dir), extra_repeat=2, resume=True))
+
+
+def test_a_run_saved_when_extra_data_was_one_directory_still_resumes(two_datasets: tuple[Path, Path],
+                                                                      tmp_path: Path) -> None:
+    main_dir, extra_dir = two_datasets
+    options = _options(main_dir, tmp_path / "old", extra_data=(extra_dir,), train={"epochs": 2})
+    train(replace(options, max_minutes=1e-9))  # stops after its first epoch
+    last = tmp_path / "old" / "last.pt"
+    checkpoint = torch.load(last, weights_only=True)
+    checkpoint["training"]["sources"]["extra_data"] = str(extra_dir)  # how such runs recorded it
+    torch.save(checkpoint, last)
+    assert len(train(replace(options, resume=True)).history) == 2
+    with pytest.raises(ValueError, match="extra_data"):
+        train(replace(options, extra_data=(make_fake_dataset(tmp_path / "elsewhere", train_episodes=2, seed=3),),
+                      resume=True))
+
+
+def test_init_from_accepts_statistics_within_float_rounding_only(two_datasets: tuple[Path, Path],
+                                                                 tmp_path: Path) -> None:
+    """The same data encoded on another CPU gives slot statistics a few 1e-7 apart: fine-tuning
+    across them is allowed; weights of really other statistics are refused."""
+    main_dir, _ = two_datasets
+    train(_options(main_dir, tmp_path / "first"))
+    checkpoint = torch.load(tmp_path / "first" / "best.pt", weights_only=True)
+    for name, shift in (("rounded", 1e-7), ("other", 1e-3)):
+        moved = dict(checkpoint, norm_stats=dict(checkpoint["norm_stats"]))
+        moved["norm_stats"]["slot_mean"] = [v + shift for v in moved["norm_stats"]["slot_mean"]]
+        torch.save(moved, tmp_path / f"{name}.pt")
+    train(_options(main_dir, tmp_path / "tuned", init_from=tmp_path / "rounded.pt"))
+    with pytest.raises(ValueError, match="other normalisation statistics"):
+        train(_options(main_dir, tmp_path / "refused", init_from=tmp_path / "other.pt"))
+
+
+def test_norm_stats_match_exactly_or_within_a_relative_tolerance() -> None:
+    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (2.0,) * 4, slot_mean=(3.0, -1.0, 0.001), slot_std=0.5)
+    near = replace(stats, slot_mean=(3.0 + 2e-7, -1.0, 0.001 + 2e-7))
+    assert stats.matches(stats) and not stats.matches(near)
+    assert stats.matches(near, rtol=1e-5) and not stats.matches(replace(stats, slot_std=0.51), rtol=1e-5)
+    assert not stats.matches(replace(stats, slot_mean=(3.0, -1.0)), rtol=1.0)  # another slot layout
 
 
 def test_init_from_starts_from_the_given_weights_and_refuses_another_model(two_datasets: tuple[Path, Path],

@@ -50,10 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="torch CPU threads (default: torch's own, one per core); give fewer when another job "
                         "shares the cores: oversubscribed threads ran epochs 4-8x slower here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or per-epoch lines")
-    p.add_argument("--extra-data", type=Path, default=None,
-                   help="a second dataset whose train windows join every epoch: the planner's own executed episodes "
-                        "(`wag-plan evaluate --record DIR`, encoded with --data's encoder); its val split is logged "
-                        "as val_extra_rollout, while best.pt is still chosen on --data's val split")
+    p.add_argument("--extra-data", type=Path, nargs="+", default=(), metavar="DIR",
+                   help="further datasets whose train windows join every epoch: the planner's own executed episodes "
+                        "(`wag-plan evaluate --record DIR`, encoded with --data's encoder; one per round of data "
+                        "aggregation); their val splits are logged together as val_extra_rollout, while best.pt is "
+                        "still chosen on --data's val split")
     p.add_argument("--extra-repeat", type=int, default=1,
                    help="each --extra-data window appears this many times per epoch (default %(default)s)")
     p.add_argument("--init-from", type=Path, default=None,
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     options = TrainOptions(data_dir=args.data, out_dir=args.out or Path("runs") / args.predictor, model=model_cfg,
                            train=train_config_from_args(args), slots_hash=args.slots_hash, device=args.device,
                            resume=args.resume, max_minutes=args.max_minutes, progress=not args.no_progress,
-                           extra_data=args.extra_data, extra_repeat=args.extra_repeat, init_from=args.init_from)
+                           extra_data=tuple(args.extra_data), extra_repeat=args.extra_repeat, init_from=args.init_from)
     summary = train(options)
     if summary.main_process and summary.history:
         last = summary.history[-1]

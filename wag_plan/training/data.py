@@ -75,13 +75,14 @@ def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_h
 
 
 def check_trained_on(path: Path, checkpoint: dict[str, Any], encoder_hash: str, stats: NormStats, *,
-                     other_cache: str, other_stats: str) -> None:
+                     other_cache: str, other_stats: str, rtol: float = 0.0) -> None:
     """Predictor weights fit the slots of one encoder and one normalisation: refuse others, saying
-    what to do (``other_cache`` / ``other_stats``)."""
+    what to do (``other_cache`` / ``other_stats``). ``rtol``: see ``NormStats.matches``."""
     if checkpoint.get("encoder_hash") != encoder_hash:
         raise ValueError(f"{path} was trained on slot cache {checkpoint.get('encoder_hash')!r}, this run reads "
                          f"{encoder_hash!r}; {other_cache}")
-    if checkpoint.get("norm_stats") != stats.to_dict():
+    saved = checkpoint.get("norm_stats")
+    if not isinstance(saved, dict) or not NormStats.from_dict(saved).matches(stats, rtol):
         raise ValueError(f"{path} was trained with other normalisation statistics than this run's data gives: "
                          f"{other_stats}")
 

@@ -60,17 +60,18 @@ class TrainOptions:
     resume: bool = False
     max_minutes: float | None = None
     progress: bool = True
-    # Windows of a second dataset (the planner's recorded episodes, `evaluate --record`) added to
-    # every epoch, ``extra_repeat`` times each; its val split is reported, not selected on.
-    extra_data: Path | None = None
+    # Windows of further datasets (the planner's recorded episodes, `evaluate --record`, one per
+    # round of data aggregation) added to every epoch, ``extra_repeat`` times each; their val
+    # splits are reported together, not selected on.
+    extra_data: tuple[Path, ...] = ()
     extra_repeat: int = 1
     # Start from these predictor weights (fine-tuning) instead of a fresh initialisation.
     init_from: Path | None = None
 
     def sources(self) -> dict[str, Any]:
         """What a resumed run must share with the one it continues, beyond the configs."""
-        return {"extra_data": None if self.extra_data is None else str(self.extra_data),
-                "extra_repeat": self.extra_repeat if self.extra_data is not None else None,
+        return {"extra_data": [str(path) for path in self.extra_data] or None,
+                "extra_repeat": self.extra_repeat if self.extra_data else None,
                 "init_from": None if self.init_from is None else str(self.init_from)}
 
 
@@ -140,7 +141,7 @@ def rollout_loss(model: LatentPredictor, window: WindowBatch) -> Tensor:
 
 
 @torch.no_grad()
-def evaluate(model: LatentPredictor, windows: SplitWindows, batch_size: int, ctx: Distributed,
+def evaluate(model: LatentPredictor, windows: SplitWindows | MixedWindows, batch_size: int, ctx: Distributed,
              seed: int) -> list[float]:
     """Mean (total, mask, futu, rollout) loss over the split, masks and random graphs drawn the
     same way every epoch; rollout = ``rollout_loss``."""
@@ -213,8 +214,15 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
-    sources = checkpoint["training"].get("sources", replace(options, extra_data=None, init_from=None).sources())
+    sources = dict(checkpoint["training"].get("sources", replace(options, extra_data=(), init_from=None).sources()))
+    if isinstance(sources["extra_data"], str):  # runs saved when --extra-data took one directory
+        sources["extra_data"] = [sources["extra_data"]]
     check_config_matches(path, sources, options.sources())
+
+
+# The same dataset, collected and encoded again on another CPU, gives slot statistics a few 1e-7
+# apart; weights trained on one fine-tune on the other.
+INIT_FROM_STATS_RTOL = 1e-5
 
 
 def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: str, stats: NormStats) -> None:
@@ -228,24 +236,33 @@ def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: s
     check_config_matches(path, saved, requested)
     check_trained_on(path, checkpoint, encoder_hash, stats,
                      other_cache="--init-from weights fit another encoder's slots",
-                     other_stats="fine-tune --init-from on the dataset it was trained on")
+                     other_stats="fine-tune --init-from on the dataset it was trained on",
+                     rtol=INIT_FROM_STATS_RTOL)
     model.load_state_dict(checkpoint["state_dict"])
 
 
 def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, frameskip: int, stats: NormStats,
-                   n_slots: int, slot_dim: int) -> tuple[SplitWindows, SplitWindows]:
-    """The extra dataset's train and val windows, read through the main dataset's slot encoder and
-    normalisation (the extra set is too small, and too unlike the expert's, to define them)."""
-    extra = Path(options.extra_data)
+                   n_slots: int, slot_dim: int) -> tuple[MixedWindows, MixedWindows]:
+    """The extra datasets' train windows (each ``extra_repeat`` times) and their val windows, read
+    through the main dataset's slot encoder and normalisation (the extra sets are too small, and
+    too unlike the expert's, to define them)."""
     if options.extra_repeat < 1:
         raise ValueError(f"--extra-repeat must be >= 1, got {options.extra_repeat}")
-    read_dataset_meta(extra)
-    if not (extra / "slots" / encoder_hash / "meta.json").is_file():
-        raise ValueError(f"--extra-data {extra} has no slot cache {encoder_hash} (the encoder of --data's); run "
-                         f"`wag-plan encode --data {extra} --checkpoint ENCODER` with the same encoder")
-    slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
-    return (SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
-            SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats))
+    resolved = [Path(path).resolve() for path in options.extra_data]
+    if len(set(resolved)) < len(resolved):
+        raise ValueError(f"--extra-data names a directory twice: {[str(p) for p in options.extra_data]}; "
+                         "give each dataset once (--extra-repeat weighs them)")
+    train_parts, val_parts = [], []
+    for extra in map(Path, options.extra_data):
+        read_dataset_meta(extra)
+        if not (extra / "slots" / encoder_hash / "meta.json").is_file():
+            raise ValueError(f"--extra-data {extra} has no slot cache {encoder_hash} (the encoder of --data's); run "
+                             f"`wag-plan encode --data {extra} --checkpoint ENCODER` with the same encoder")
+        slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
+        train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
+                            options.extra_repeat))
+        val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
+    return MixedWindows(train_parts), MixedWindows(val_parts)
 
 
 def train(options: TrainOptions) -> TrainSummary:
@@ -276,12 +293,12 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     if len(val_windows) < ctx.world_size:
         raise ValueError(f"the val split has {len(val_windows)} windows of {n_frames} frames; need >= "
                          f"{ctx.world_size}")
-    extra_val: SplitWindows | None = None
+    extra_val: MixedWindows | None = None
     epoch_windows: SplitWindows | MixedWindows = train_windows
-    if options.extra_data is not None:
+    if options.extra_data:
         extra_train, extra_val = _extra_windows(options, encoder_hash, n_frames, model_cfg.frameskip, stats,
                                                 model_cfg.n_slots, model_cfg.slot_dim)
-        epoch_windows = MixedWindows([(train_windows, 1), (extra_train, options.extra_repeat)])
+        epoch_windows = MixedWindows([(train_windows, 1), *extra_train.sources])
         if len(extra_val) < ctx.world_size:
             raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
                              f"{ctx.world_size}")
