@@ -250,3 +250,29 @@ def test_evaluate_record_then_fine_tune_on_it(tmp_path: Path, capsys: pytest.Cap
     log = json.loads((tmp_path / "tuned" / "log.json").read_text())
     assert log["data"]["init_from"] == str(tmp_path / "base" / "best.pt") and log["data"]["extra_windows"] > 0
     assert np.isfinite(log["epochs"][0]["val_extra_rollout"])
+
+
+def test_config_from_takes_a_checkpoints_model_config_and_flags_override_it(two_datasets: tuple[Path, Path],
+                                                                            tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture) -> None:
+    import argparse
+
+    from wag_plan.training.command import model_config_from_args, register
+
+    main_dir, _ = two_datasets
+    train(replace(_options(main_dir, tmp_path / "base"), model=WagConfig(mlp_width=32, pred_len=5, k_neighbours=3)))
+    saved = tmp_path / "base" / "best.pt"
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+
+    def config(*flags: str) -> object:
+        return model_config_from_args(parser.parse_args(["train", "--data", str(main_dir), *flags]))
+
+    assert config("--config-from", str(saved)) == WagConfig(mlp_width=32, pred_len=5, k_neighbours=3)
+    assert config("--config-from", str(saved), "--k", "2", "--no-tgnn") == \
+        WagConfig(mlp_width=32, pred_len=5, k_neighbours=2, tgnn=False)
+    assert config() == WagConfig()  # without it, the defaults as before
+    with pytest.raises(ValueError, match="not --predictor cjepa"):
+        config("--config-from", str(saved), "--predictor", "cjepa")
+    with pytest.raises(FileNotFoundError):
+        config("--config-from", str(tmp_path / "missing.pt"))

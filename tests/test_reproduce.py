@@ -169,16 +169,16 @@ def test_edge_messages_reach_the_train_stage_and_the_default_keeps_its_arguments
 def test_a_failed_call_keeps_its_wall_time_in_the_stage_total(tmp_path: Path) -> None:
     import pytest
 
-    from wag_plan.reproduce import Stage, StageFailed, StageLog, _run_stage
+    from wag_plan.reproduce import Stage, StageFailed, StageLog, run_stage
 
     log = StageLog(tmp_path / "stages.json")
     with pytest.raises(StageFailed, match="stage probe failed"):
-        _run_stage(Stage("probe", ["evaluate", "--checkpoint", str(tmp_path / "missing")]), log, tmp_path)
+        run_stage(Stage("probe", ["evaluate", "--checkpoint", str(tmp_path / "missing")]), log, tmp_path)
     entry = json.loads((tmp_path / "stages.json").read_text())["probe"]
     assert entry["status"] == "started" and entry["attempts"][0]["ended"].startswith("failed")
     failed_s = entry["attempts"][0]["wall_s"]
     assert failed_s > 0 and entry["total_wall_s"] == failed_s
-    _run_stage(Stage("probe", ["--help"]), log, tmp_path)  # the call that finishes it
+    run_stage(Stage("probe", ["--help"]), log, tmp_path)  # the call that finishes it
     entry = json.loads((tmp_path / "stages.json").read_text())["probe"]
     assert entry["status"] == "finished" and [a["ended"] for a in entry["attempts"]][1] == "finished"
     assert entry["wall_s"] == entry["attempts"][1]["wall_s"]  # the finishing call's, as before

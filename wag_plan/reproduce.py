@@ -273,7 +273,9 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
     ]
 
 
-def _run_stage(stage: Stage, log: StageLog, out: Path) -> None:
+def run_stage(stage: Stage, log: StageLog, out: Path, command: str = "reproduce") -> None:
+    """Run one stage's command in a subprocess, recording the call in ``log``; ``command``: the
+    `wag-plan` command whose rerun resumes it (named in the failure)."""
     argv = list(stage.argv)
     if log.status(stage.name) == "started" and stage.resume_flag and stage.resume_marker is not None \
             and stage.resume_marker.exists():
@@ -286,7 +288,7 @@ def _run_stage(stage: Stage, log: StageLog, out: Path) -> None:
                  "started": time.strftime("%Y-%m-%dT%H:%M:%S")}]
     log.record(stage.name, status="started", argv=["wag-plan", *argv], settings=stage_settings(stage.argv, out),
                git_commit=commit, git_dirty=dirty, attempts=attempts)
-    print(f"[reproduce] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
+    print(f"[{command}] {stage.name}: wag-plan {' '.join(argv)}", flush=True)
     start = time.time()
     ended = "interrupted"
     try:
@@ -299,7 +301,7 @@ def _run_stage(stage: Stage, log: StageLog, out: Path) -> None:
         attempts[-1].update(wall_s=round(time.time() - start, 1), ended=ended)
         log.record(stage.name, attempts=attempts, total_wall_s=stage_wall_seconds(attempts))
     if result.returncode != 0:
-        raise StageFailed(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan reproduce` "
+        raise StageFailed(f"stage {stage.name} failed (exit {result.returncode}); rerun `wag-plan {command}` "
                            "with the same arguments to resume")
     log.record(stage.name, status="finished", wall_s=attempts[-1]["wall_s"])
 
@@ -373,7 +375,7 @@ def _versions() -> dict[str, str]:
             "platform": platform.platform()}
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -384,25 +386,25 @@ def _summary(results: dict[str, Any]) -> dict[str, Any]:
 def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: list[str]) -> Path:
     """OUT/checkpoint/provenance.json from the stage log and the stages' own JSON outputs."""
     p = _paths(out)
-    train_log = _read_json(p["predictor_run"] / "log.json") or {}
-    results = _read_json(p["eval"] / "results.json") or {}
-    data_meta = _read_json(p["data"] / "meta.json") or {}
+    train_log = read_json(p["predictor_run"] / "log.json") or {}
+    results = read_json(p["eval"] / "results.json") or {}
+    data_meta = read_json(p["data"] / "meta.json") or {}
     provenance = {
         "command": command,
         "config": asdict(cfg),
         "stages": log.entries,
         "versions": _versions(),  # when this file was written; stages[...]["git_commit"]: when each ran
         "dataset": {"meta": {k: data_meta.get(k) for k in ("seed", "render_size", "splits", "policy", "stats")},
-                    "stats": _read_json(p["data_stats"])},
-        "encoder": {"kind": cfg.encoder_kind, "metrics": _read_json(p["encoder_report"])},
+                    "stats": read_json(p["data_stats"])},
+        "encoder": {"kind": cfg.encoder_kind, "metrics": read_json(p["encoder_report"])},
         "predictor": {"kind": cfg.predictor, "training_log": train_log},
-        "proposal": {"training_log": _read_json(p["proposal_run"] / "log.json")},
+        "proposal": {"training_log": read_json(p["proposal_run"] / "log.json")},
         "evaluate": _summary(results),
-        "evaluate_cem_policy": _summary(_read_json(p["eval_cem_policy"] / "results.json") or {}),
-        "evaluate_policy": _summary(_read_json(p["eval_policy"] / "results.json") or {}),
-        "evaluate_policy_closed_loop": _summary(_read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
-        "evaluate_cem_policy_trust": _summary(_read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
-        "evaluate_oracle_cem_policy": _summary(_read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
+        "evaluate_cem_policy": _summary(read_json(p["eval_cem_policy"] / "results.json") or {}),
+        "evaluate_policy": _summary(read_json(p["eval_policy"] / "results.json") or {}),
+        "evaluate_policy_closed_loop": _summary(read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
+        "evaluate_cem_policy_trust": _summary(read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
+        "evaluate_oracle_cem_policy": _summary(read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
     }
     path = p["checkpoint"] / "provenance.json"
     write_json_atomic(path, provenance)
@@ -467,10 +469,10 @@ def run(cfg: ReproduceConfig, out: Path, command: list[str], rerun_from: str | N
         if log.status(stage.name) == "finished":
             print(f"[reproduce] {stage.name}: done earlier, skipped", flush=True)
             continue
-        _run_stage(stage, log, out)
+        run_stage(stage, log, out)
     path = write_provenance(cfg, out, log, command)
     total = sum(e.get("total_wall_s", e.get("wall_s", 0.0)) for e in log.entries.values())
-    results = _read_json(_paths(out)["eval"] / "results.json") or {}
+    results = read_json(_paths(out)["eval"] / "results.json") or {}
     print(f"reproduce: checkpoint {path.parent} ({total / 60:.1f} min of stages); mean success "
           f"{results.get('mean_success_rate', float('nan')):.3f} over seeds {list(cfg.eval_seeds)}")
     return path

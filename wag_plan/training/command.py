@@ -9,6 +9,7 @@ wag_plan.cli train ...`` (``--batch-size`` is then the global batch).
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "still chosen on --data's val split")
     p.add_argument("--extra-repeat", type=int, default=1,
                    help="each --extra-data window appears this many times per epoch (default %(default)s)")
+    p.add_argument("--config-from", type=Path, default=None, metavar="PRED.pt",
+                   help="start from this predictor checkpoint's model config instead of the defaults (model "
+                        "flags given as well override it), e.g. to fine-tune it with --init-from without "
+                        "repeating the flags it was trained with")
     p.add_argument("--init-from", type=Path, default=None,
                    help="start from this predictor checkpoint's weights (same model config, slots and "
                         "normalisation; for WaG the graph's settings --graph, --k, --action-edges may differ, "
@@ -120,9 +125,24 @@ def model_config_from_args(args: argparse.Namespace) -> WagConfig | CJepaConfig:
     fields: dict[str, Any] = {field: getattr(args, dest) for dest, field in own.items()
                               if getattr(args, dest) is not None}
     if args.predictor == "wag":
-        fields["tgnn"] = not args.no_tgnn
-        fields["memory_predictor"] = not args.no_memory_predictor
-    return cls(**fields)
+        # Store-true flags: given, they switch the part off; left out, the base config decides.
+        fields.update({name: False for name, off in (("tgnn", args.no_tgnn),
+                                                     ("memory_predictor", args.no_memory_predictor)) if off})
+    if getattr(args, "config_from", None) is None:
+        return cls(**fields)
+    base = _saved_config(args.config_from)
+    if not isinstance(base, cls):
+        raise ValueError(f"--config-from {args.config_from} holds a {base.to_dict()['predictor']} predictor's "
+                         f"config, not --predictor {args.predictor}'s")
+    return replace(base, **fields)
+
+
+def _saved_config(path: Path) -> WagConfig | CJepaConfig:
+    from wag_plan.atomic_io import load_torch_checked
+    from wag_plan.model.checkpoint import PREDICTOR_KIND
+    from wag_plan.model.config import config_from_dict
+
+    return config_from_dict(load_torch_checked(path, PREDICTOR_KIND)["config"])
 
 
 def train_config_from_args(args: argparse.Namespace) -> TrainConfig:

@@ -262,7 +262,13 @@ def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, fram
         train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
                             options.extra_repeat))
         val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
-    return MixedWindows(train_parts), MixedWindows(val_parts)
+    # A small recorded set may hold no episode as long as a window in one split; the others still count.
+    for split, parts in (("train", train_parts), ("val", val_parts)):
+        if not any(len(windows) for windows, _ in parts):
+            raise ValueError(f"--extra-data's {split} splits hold no window of {n_frames} frames at frameskip "
+                             f"{frameskip}: record longer or more episodes")
+    return (MixedWindows([part for part in train_parts if len(part[0])]),
+            MixedWindows([part for part in val_parts if len(part[0])]))
 
 
 def train(options: TrainOptions) -> TrainSummary:

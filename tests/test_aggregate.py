@@ -1,0 +1,99 @@
+"""`wag-plan aggregate`: rounds of record, encode, fine-tune, assemble on a tiny checkpoint."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from wag_plan.aggregate import AggregateConfig, aggregate_stages
+from wag_plan.cli import main
+from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from wag_plan.evaluation.testing import write_tiny_checkpoint
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A scripted dataset and a tiny checkpoint whose wag.pt was trained on it (as a shipped one is)."""
+    root = tmp_path_factory.mktemp("agg")
+    data = write_scripted_dataset(root / "data", ScriptedPushConfig(n_train_episodes=4, n_val_episodes=2,
+                                                                    episode_length=60))
+    ckpt = write_tiny_checkpoint(root / "ckpt", data, models=("wag",))
+    assert main(["encode", "--data", str(data), "--checkpoint", str(ckpt / "encoder.pt"), "--device", "cpu"]) == 0
+    assert main(["train", "--data", str(data), "--out", str(root / "base"), "--epochs", "1", "--batch-size", "8",
+                 "--mlp-width", "32", "--pred-len", "5", "--device", "cpu", "--no-progress"]) == 0
+    shutil.copyfile(root / "base" / "best.pt", ckpt / "wag.pt")
+    return data, ckpt
+
+
+def _command(data: Path, ckpt: Path, out: Path, rounds: int = 2) -> list[str]:
+    return ["aggregate", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(out), "--rounds", str(rounds),
+            "--seeds-per-round", "1", "--episodes-per-seed", "3", "--samples", "8", "--iterations", "2",
+            "--epochs-per-round", "1", "--batch-size", "8", "--extra-repeat", "2", "--eval-seeds", "0",
+            "--device", "cpu", "--threads", "1"]
+
+
+def test_rounds_fine_tune_on_every_recorded_set_so_far_and_resume(trained_checkpoint: tuple[Path, Path],
+                                                                 tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture) -> None:
+    data, ckpt = trained_checkpoint
+    out = tmp_path / "agg"
+    assert main(_command(data, ckpt, out)) == 0
+    assert "success on each round's train problems" in capsys.readouterr().out
+    stages = json.loads((out / "stages.json").read_text())
+    assert all(entry["status"] == "finished" for entry in stages.values())
+    second = json.loads((out / "ft_r2" / "log.json").read_text())["data"]
+    assert second["extra_data"] == [str(out / "rec_r1"), str(out / "rec_r2")]
+    assert second["init_from"] == str(out / "ft_r1" / "best.pt")
+    # Round 2 planned with round 1's checkpoint, which holds round 1's predictor and the rest unchanged.
+    assert "--checkpoint" in stages["record-r2"]["argv"]
+    assert stages["record-r2"]["argv"][stages["record-r2"]["argv"].index("--checkpoint") + 1] == str(out / "ckpt_r1")
+    for k in (1, 2):
+        assert (out / f"ckpt_r{k}" / "wag.pt").read_bytes() == (out / f"ft_r{k}" / "best.pt").read_bytes()
+        assert (out / f"ckpt_r{k}" / "encoder.pt").read_bytes() == (ckpt / "encoder.pt").read_bytes()
+    # The fine-tuned predictor keeps the starting one's model config (--config-from), not the defaults.
+    config = torch.load(out / "ft_r2" / "best.pt", weights_only=True)["config"]
+    assert config == torch.load(ckpt / "wag.pt", weights_only=True)["config"] and config["mlp_width"] == 32
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["round"] for r in summary["rounds"]] == [1, 2]
+    assert all(0.0 <= r["train_problems_success_rate"] <= 1.0 for r in summary["rounds"])
+    final = json.loads((out / "eval" / "results.json").read_text())
+    assert summary["evaluate"]["mean_success_rate"] == final["mean_success_rate"]
+    # The same command again resumes: every stage is skipped and nothing changes.
+    before = (out / "ckpt_r2" / "wag.pt").read_bytes()
+    assert main(_command(data, ckpt, out)) == 0
+    assert capsys.readouterr().out.count("done earlier, skipped") == len(stages) - 2  # the assemblies are silent
+    assert (out / "ckpt_r2" / "wag.pt").read_bytes() == before
+    # Other settings for stages that already ran are refused, naming the stage.
+    assert main(_command(data, ckpt, out, rounds=3)) == 2
+    assert "stage export finished earlier with other arguments" in capsys.readouterr().err
+
+
+def test_each_round_plans_on_seeds_of_its_own() -> None:
+    cfg = AggregateConfig(rounds=3, first_seed=100, seeds_per_round=2)
+    assert [cfg.round_seeds(k) for k in (1, 2, 3)] == [[100, 101], [102, 103], [104, 105]]
+    stages = aggregate_stages(cfg, Path("ckpt"), Path("data"), Path("out"))
+    export = stages[0].argv
+    assert export[export.index("--window-seeds") + 1:export.index("--window-episodes")] == \
+        ["100", "101", "102", "103", "104", "105"]
+    assert export[export.index("--split") + 1] == "train"  # never the evaluation episodes
+    with pytest.raises(ValueError, match="--rounds 0"):
+        AggregateConfig(rounds=0)
+
+
+def test_a_checkpoint_without_a_predictor_or_data_is_refused(trained_checkpoint: tuple[Path, Path], tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    data, ckpt = trained_checkpoint
+    partial = tmp_path / "partial"
+    shutil.copytree(ckpt, partial)
+    (partial / "wag.pt").unlink()
+    assert main(_command(data, partial, tmp_path / "out")) == 2
+    assert "lacks wag.pt" in capsys.readouterr().err
+    assert main(_command(tmp_path / "nowhere", ckpt, tmp_path / "out")) == 2
+    assert "no meta.json" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
