@@ -69,9 +69,24 @@ def test_rounds_fine_tune_on_every_recorded_set_so_far_and_resume(trained_checkp
     assert main(_command(data, ckpt, out)) == 0
     assert capsys.readouterr().out.count("done earlier, skipped") == len(stages) - 2  # the assemblies are silent
     assert (out / "ckpt_r2" / "wag.pt").read_bytes() == before
-    # Other settings for stages that already ran are refused, naming the stage.
+    # Each round's checkpoint says how its predictor was made, not what the starting one's provenance says.
+    provenance = json.loads((out / "ckpt_r2" / "provenance.json").read_text())
+    assert provenance["made_by"] == "wag-plan aggregate" and provenance["round"] == 2
+    assert set(provenance["stages"]) == {"export", *(f"{s}-r{k}" for s in ("record", "encode", "train", "assemble")
+                                                     for k in (1, 2))}
+    assert provenance["predictor"]["training_log"]["data"]["init_from"] == str(out / "ft_r1" / "best.pt")
+    # A record stage killed after its dataset was written, before the log said so, is done, not rerun
+    # (evaluate never overwrites a finished record).
+    log = json.loads((out / "stages.json").read_text())
+    log["record-r2"]["status"] = "started"
+    (out / "stages.json").write_text(json.dumps(log))
+    assert main(_command(data, ckpt, out)) == 0
+    assert "record-r2: its dataset and results were written by the last call" in capsys.readouterr().out
+    assert json.loads((out / "stages.json").read_text())["record-r2"]["status"] == "finished"
+    # Other settings for stages that already ran are refused, naming the stage and what to do instead.
     assert main(_command(data, ckpt, out, rounds=3)) == 2
-    assert "stage export finished earlier with other arguments" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "stage export finished earlier with other arguments" in err and "start another --out" in err
 
 
 def test_each_round_plans_on_seeds_of_its_own() -> None:
@@ -96,4 +111,10 @@ def test_a_checkpoint_without_a_predictor_or_data_is_refused(trained_checkpoint:
     assert "lacks wag.pt" in capsys.readouterr().err
     assert main(_command(tmp_path / "nowhere", ckpt, tmp_path / "out")) == 2
     assert "no meta.json" in capsys.readouterr().err
+    unencoded = tmp_path / "unencoded"
+    shutil.copytree(data, unencoded, ignore=shutil.ignore_patterns("slots"))
+    assert main(_command(unencoded, ckpt, tmp_path / "out")) == 2
+    assert "has no slot cache" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*_command(data, ckpt, tmp_path / "out"), "--device", "cuda:0"])  # the stages take auto|cpu|cuda
     assert not (tmp_path / "out").exists()

@@ -140,6 +140,17 @@ def test_several_extra_datasets_join_the_epoch_once_each(two_datasets: tuple[Pat
         train(_options(main_dir, tmp_path / "two", extra_data=(second, extra_dir), extra_repeat=2, resume=True))
 
 
+def test_a_recorded_set_too_short_for_a_window_is_skipped_but_not_all_of_them(two_datasets: tuple[Path, Path],
+                                                                              tmp_path: Path) -> None:
+    main_dir, extra_dir = two_datasets
+    short = make_fake_dataset(tmp_path / "short", train_episodes=2, length=20, seed=4)  # a window spans 36 rows
+    train(_options(main_dir, tmp_path / "mixed", extra_data=(extra_dir, short)))
+    log = json.loads((tmp_path / "mixed" / "log.json").read_text())
+    assert log["data"]["extra_windows"] == len(_windows(extra_dir, main_dir))
+    with pytest.raises(ValueError, match="hold no window of 8 frames"):
+        train(_options(main_dir, tmp_path / "none", extra_data=(short,)))
+
+
 def test_a_run_saved_when_extra_data_was_one_directory_still_resumes(two_datasets: tuple[Path, Path],
                                                                       tmp_path: Path) -> None:
     main_dir, extra_dir = two_datasets
@@ -177,6 +188,8 @@ def test_norm_stats_match_exactly_or_within_a_relative_tolerance() -> None:
     assert stats.matches(stats) and not stats.matches(near)
     assert stats.matches(near, rtol=1e-5) and not stats.matches(replace(stats, slot_std=0.51), rtol=1e-5)
     assert not stats.matches(replace(stats, slot_mean=(3.0, -1.0)), rtol=1.0)  # another slot layout
+    assert near.matches(stats, rtol=1e-5)  # symmetric
+    assert not stats.matches(replace(stats, slot_std=float("nan")), rtol=1.0)
 
 
 def test_init_from_starts_from_the_given_weights_and_refuses_another_model(two_datasets: tuple[Path, Path],
@@ -253,8 +266,7 @@ def test_evaluate_record_then_fine_tune_on_it(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_config_from_takes_a_checkpoints_model_config_and_flags_override_it(two_datasets: tuple[Path, Path],
-                                                                            tmp_path: Path,
-                                                                            capsys: pytest.CaptureFixture) -> None:
+                                                                            tmp_path: Path) -> None:
     import argparse
 
     from wag_plan.training.command import model_config_from_args, register

@@ -24,13 +24,20 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
-from wag_plan.atomic_io import write_json_atomic
+from wag_plan.atomic_io import load_torch_checked, write_json_atomic
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
-from wag_plan.reproduce import (STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged, check_finished_stages,
-                                read_json, run_stage)
+from wag_plan.model.checkpoint import PREDICTOR_KIND
+from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
+                                check_finished_stages, read_json, results_summary, run_stage, versions)
+
+DEVICES = ("auto", "cpu", "cuda")  # what every stage's command accepts
+# A finished run folder keeps its rounds: to go on, start a new one from its last checkpoint.
+NEW_RUN_HINT = ("start another --out with --checkpoint OUT/ckpt_rK to go on from a finished run "
+                "(stage {stage} cannot change in this one)")
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,10 @@ class AggregateConfig:
             raise ValueError(f"these must be >= 1: {', '.join(f'{k} {v}' for k, v in small.items())}")
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
+        if not 0.0 <= self.lr_final <= 1.0:
+            raise ValueError(f"--lr-final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
+        if self.device not in DEVICES:
+            raise ValueError(f"--device must be one of {DEVICES}, got {self.device!r}")
 
     def round_seeds(self, k: int) -> list[int]:
         """The train-split problem seeds of round k (1-based)."""
@@ -75,10 +86,12 @@ class AggregateConfig:
 
 
 def _common(cfg: AggregateConfig) -> list[str]:
+    """The device and thread flags every stage's command takes."""
     return ["--device", cfg.device, *(["--threads", str(cfg.threads)] if cfg.threads is not None else [])]
 
 
 def _budget(cfg: AggregateConfig) -> list[str]:
+    """The planner's budget flags, when not the protocol's."""
     out: list[str] = []
     if cfg.samples is not None:
         out += ["--samples", str(cfg.samples), "--elites", str(max(1, cfg.samples // 10))]
@@ -129,10 +142,11 @@ def aggregate_stages(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Pa
 
 
 def assemble_round(checkpoint: Path, out: Path, k: int) -> Path:
-    """OUT/ckpt_rK: every file of the starting checkpoint, with round k's best predictor as wag.pt."""
+    """OUT/ckpt_rK: the starting checkpoint's files with round k's best predictor as wag.pt (its
+    provenance.json, which describes another wag.pt, is replaced by the round's: ``write_round_provenance``)."""
     target = out / f"ckpt_r{k}"
     target.mkdir(parents=True, exist_ok=True)
-    sources = {p.name: p for p in checkpoint.iterdir() if p.is_file()}
+    sources = {p.name: p for p in checkpoint.iterdir() if p.is_file() and p.name != PROVENANCE_FILE}
     sources[PREDICTOR_FILES["wag"]] = out / f"ft_r{k}" / "best.pt"
     for name, src in sorted(sources.items()):
         tmp = target / f".{name}.tmp"
@@ -141,23 +155,45 @@ def assemble_round(checkpoint: Path, out: Path, k: int) -> Path:
     return target
 
 
-def _round_summary(cfg: AggregateConfig, out: Path) -> dict[str, object]:
+def _round_of(stage_name: str) -> int | None:
+    """K of a round's stage ("record-r2" -> 2); None for the export and the final evaluation."""
+    prefix, _, k = stage_name.rpartition("-r")
+    return int(k) if prefix and k.isdigit() else None
+
+
+def write_round_provenance(cfg: AggregateConfig, checkpoint: Path, out: Path, k: int, log: StageLog,
+                           command: list[str]) -> None:
+    """OUT/ckpt_rK/provenance.json: how round k's predictor was made, on which starting checkpoint."""
+    stages = {name: entry for name, entry in log.entries.items()
+              if name == "export" or _round_of(name) in range(1, k + 1)}
+    write_json_atomic(out / f"ckpt_r{k}" / PROVENANCE_FILE, {
+        "made_by": "wag-plan aggregate", "command": command, "round": k, "config": asdict(cfg),
+        "base_checkpoint": str(checkpoint), "base_provenance": read_json(checkpoint / PROVENANCE_FILE),
+        "stages": stages, "versions": versions(),
+        "predictor": {"kind": "wag", "training_log": read_json(out / f"ft_r{k}" / "log.json")},
+        "recorded_with_previous_model": results_summary(read_json(out / f"eval_r{k}" / "results.json") or {})})
+
+
+def round_summary(cfg: AggregateConfig, out: Path) -> dict[str, Any]:
+    """Per round: the success of the model that planned it on its train problems, and its
+    fine-tune's losses; then the final evaluation's figures."""
     rounds = []
     for k in range(1, cfg.rounds + 1):
         recorded = read_json(out / f"eval_r{k}" / "results.json") or {}
-        log = read_json(out / f"ft_r{k}" / "log.json") or {}
-        epochs = log.get("epochs", [])
+        epochs = (read_json(out / f"ft_r{k}" / "log.json") or {}).get("epochs", [])
         rounds.append({"round": k, "seeds": cfg.round_seeds(k),
-                       "planned_with": "start" if k == 1 else f"ckpt_r{k - 1}",
+                       "planned_with": "the starting checkpoint" if k == 1 else f"ckpt_r{k - 1}",
                        "train_problems_success_rate": recorded.get("mean_success_rate"),
                        "best_val_loss": min((e["val_loss"] for e in epochs), default=None),
-                       "val_extra_rollout": epochs[-1].get("val_extra_rollout") if epochs else None})
+                       # Over the recorded sets of rounds 1..k together: not comparable across rounds.
+                       "val_extra_rollout_pooled": epochs[-1].get("val_extra_rollout") if epochs else None})
     final = read_json(out / "eval" / "results.json") or {}
     return {"rounds": rounds, "evaluate": {k: final.get(k) for k in ("mean_success_rate", "std_success_rate",
                                                                     "seeds", "wall_time_s")}}
 
 
-def run(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Path) -> dict[str, object]:
+def _check_inputs(checkpoint: Path, data: Path) -> None:
+    """Refuse, before hours of planning, a checkpoint folder or dataset the rounds cannot use."""
     for name in (ENCODER_FILE, PREDICTOR_FILES["wag"], "episodes.npz"):
         if not (checkpoint / name).is_file():
             raise FileNotFoundError(f"--checkpoint {checkpoint} lacks {name}: give a WaG checkpoint folder "
@@ -165,21 +201,42 @@ def run(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Path) -> dict[s
     if not (data / "meta.json").is_file():
         raise FileNotFoundError(f"--data {data} is no dataset (no meta.json): give the expert dataset the "
                                 "checkpoint's predictor was trained on, encoded with its encoder")
+    encoder_hash = load_torch_checked(checkpoint / PREDICTOR_FILES["wag"], PREDICTOR_KIND).get("encoder_hash")
+    if not (data / "slots" / str(encoder_hash) / "meta.json").is_file():
+        raise ValueError(f"--data {data} has no slot cache {encoder_hash} (the checkpoint's encoder); run "
+                         f"`wag-plan encode --data {data} --checkpoint {checkpoint / ENCODER_FILE}` first")
+
+
+def _record_already_written(stage: Stage, log: StageLog, out: Path) -> bool:
+    """A record stage killed after `evaluate --record` wrote its dataset but before the log said so
+    cannot run again (a finished record is never overwritten); its outputs are complete, so it is done."""
+    k = _round_of(stage.name)
+    return (stage.name.startswith("record-r") and log.status(stage.name) == "started"
+            and (out / f"rec_r{k}" / "meta.json").is_file() and (out / f"eval_r{k}" / "results.json").is_file())
+
+
+def run(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Path, command: list[str]) -> dict[str, Any]:
+    """Run (or resume) every round, then the final evaluation; returns ``round_summary``."""
+    _check_inputs(checkpoint, data)
     log = StageLog(out / STAGES_FILE)
     stages = aggregate_stages(cfg, checkpoint, data, out)
-    check_finished_stages(stages, log, out)
+    check_finished_stages(stages, log, out, hint=NEW_RUN_HINT)
     out.mkdir(parents=True, exist_ok=True)
     for stage in stages:
         if log.status(stage.name) == "finished":
             print(f"[aggregate] {stage.name}: done earlier, skipped", flush=True)
+        elif _record_already_written(stage, log, out):
+            print(f"[aggregate] {stage.name}: its dataset and results were written by the last call", flush=True)
+            log.record(stage.name, status="finished")
         else:
             run_stage(stage, log, out, command="aggregate")
-        if stage.name.startswith("train-r"):
-            k = int(stage.name.removeprefix("train-r"))
+        k = _round_of(stage.name)
+        if stage.name.startswith("train-r") and k is not None:
             if log.status(f"assemble-r{k}") != "finished":
                 assemble_round(checkpoint, out, k)
                 log.record(f"assemble-r{k}", status="finished")
-    summary = _round_summary(cfg, out)
+            write_round_provenance(cfg, checkpoint, out, k, log, command)
+    summary = round_summary(cfg, out)
     write_json_atomic(out / "summary.json", summary)
     return summary
 
@@ -209,7 +266,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default: the protocol's 30)")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--device", default=d.device)
+    p.add_argument("--device", choices=DEVICES, default=d.device)
     p.add_argument("--threads", type=int, default=None)
     p.set_defaults(func=_main)
 
@@ -223,17 +280,17 @@ def _main(args: argparse.Namespace) -> int:
                               lr_final=args.lr_final, eval_seeds=tuple(args.eval_seeds), samples=args.samples,
                               iterations=args.iterations, batch_size=args.batch_size, device=args.device,
                               threads=args.threads)
-        summary = run(cfg, args.checkpoint, args.data, args.out)
+        summary = run(cfg, args.checkpoint, args.data, args.out, ["wag-plan", *sys.argv[1:]])
     except (ValueError, FileNotFoundError, StageSettingsChanged) as err:
         print(f"wag-plan aggregate: {err}", file=sys.stderr)
         return 2
     except StageFailed as err:
         print(f"wag-plan aggregate: {err}", file=sys.stderr)
         return 1
-    trend = ", ".join(f"{r['train_problems_success_rate']:.3f}" for r in summary["rounds"]  # type: ignore[index]
-                      if r["train_problems_success_rate"] is not None)
-    final = summary["evaluate"]["mean_success_rate"]  # type: ignore[index]
-    print(f"aggregate: {cfg.rounds} rounds in {args.out}; success on each round's train problems {trend}; "
-          f"final checkpoint {args.out / f'ckpt_r{cfg.rounds}'}: mean success {final:.3f} over seeds "
-          f"{list(cfg.eval_seeds)}")
+    rates = [r["train_problems_success_rate"] for r in summary["rounds"]]
+    final = summary["evaluate"]["mean_success_rate"]
+    print(f"aggregate: {cfg.rounds} rounds in {args.out}; success on each round's train problems "
+          f"{', '.join(f'{r:.3f}' for r in rates if r is not None)}; final checkpoint "
+          f"{args.out / f'ckpt_r{cfg.rounds}'}: mean success "
+          f"{'n/a' if final is None else f'{final:.3f}'} over seeds {list(cfg.eval_seeds)}")
     return 0

@@ -50,6 +50,7 @@ from wag_plan.model.config import MASKING_KINDS, MESSAGE_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
+PROVENANCE_FILE = "provenance.json"
 # What assemble_checkpoint copies into OUT/checkpoint, under the names the evaluator loads.
 ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
 
@@ -311,10 +312,15 @@ def stage_wall_seconds(attempts: list[dict[str, Any]]) -> float:
     return round(sum(a.get("wall_s", 0.0) for a in attempts), 1)
 
 
-def check_finished_stages(stages: list[Stage], log: StageLog, out: Path) -> None:
+RERUN_HINT = ("add --rerun-from {stage} to run it and every later stage again (their outputs are moved to "
+              "OUT/superseded/)")
+
+
+def check_finished_stages(stages: list[Stage], log: StageLog, out: Path, hint: str = RERUN_HINT) -> None:
     """Refuse to reuse a finished stage that ran with other arguments than the ones asked for now
     (provenance would record the new ones beside outputs of the old). Entries written before
-    stages recorded their settings are not checked."""
+    stages recorded their settings are not checked. ``hint``: what else the user may do, with
+    ``{stage}`` for the stage's name."""
     for stage in stages:
         entry = log.entries.get(stage.name, {})
         if entry.get("status") != "finished" or "settings" not in entry:
@@ -324,9 +330,8 @@ def check_finished_stages(stages: list[Stage], log: StageLog, out: Path) -> None
             ran = " ".join(entry["settings"])
             raise StageSettingsChanged(
                 f"stage {stage.name} finished earlier with other arguments:\n  ran:     {ran}\n"
-                f"  now:     {' '.join(wanted)}\nrerun with the original arguments to resume, or add "
-                f"--rerun-from {stage.name} to run it and every later stage again (their outputs are moved to "
-                f"OUT/superseded/)")
+                f"  now:     {' '.join(wanted)}\nrerun with the original arguments to resume, or "
+                + hint.format(stage=stage.name))
 
 
 def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
@@ -363,7 +368,8 @@ def _git_dirty() -> bool | None:
     return bool(done.stdout.strip()) if done.returncode == 0 else None
 
 
-def _versions() -> dict[str, str]:
+def versions() -> dict[str, str]:
+    """The code and library versions a provenance records."""
     import numpy
     import pymunk
     import torch
@@ -379,7 +385,8 @@ def read_json(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _summary(results: dict[str, Any]) -> dict[str, Any]:
+def results_summary(results: dict[str, Any]) -> dict[str, Any]:
+    """An evaluation's results.json without its per-episode lists."""
     return {k: v for k, v in results.items() if k not in ("episodes", "records")}
 
 
@@ -393,20 +400,20 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "command": command,
         "config": asdict(cfg),
         "stages": log.entries,
-        "versions": _versions(),  # when this file was written; stages[...]["git_commit"]: when each ran
+        "versions": versions(),  # when this file was written; stages[...]["git_commit"]: when each ran
         "dataset": {"meta": {k: data_meta.get(k) for k in ("seed", "render_size", "splits", "policy", "stats")},
                     "stats": read_json(p["data_stats"])},
         "encoder": {"kind": cfg.encoder_kind, "metrics": read_json(p["encoder_report"])},
         "predictor": {"kind": cfg.predictor, "training_log": train_log},
         "proposal": {"training_log": read_json(p["proposal_run"] / "log.json")},
-        "evaluate": _summary(results),
-        "evaluate_cem_policy": _summary(read_json(p["eval_cem_policy"] / "results.json") or {}),
-        "evaluate_policy": _summary(read_json(p["eval_policy"] / "results.json") or {}),
-        "evaluate_policy_closed_loop": _summary(read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
-        "evaluate_cem_policy_trust": _summary(read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
-        "evaluate_oracle_cem_policy": _summary(read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
+        "evaluate": results_summary(results),
+        "evaluate_cem_policy": results_summary(read_json(p["eval_cem_policy"] / "results.json") or {}),
+        "evaluate_policy": results_summary(read_json(p["eval_policy"] / "results.json") or {}),
+        "evaluate_policy_closed_loop": results_summary(read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
+        "evaluate_cem_policy_trust": results_summary(read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
+        "evaluate_oracle_cem_policy": results_summary(read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
     }
-    path = p["checkpoint"] / "provenance.json"
+    path = p["checkpoint"] / PROVENANCE_FILE
     write_json_atomic(path, provenance)
     return path
 
@@ -440,7 +447,7 @@ def supersede(stages: list[Stage], first: str, log: StageLog, out: Path) -> Path
     ckpt = _paths(out)["checkpoint"]
     # The provenance describes the old stages, and the assembled copies are the old outputs:
     # neither may stay in OUT/checkpoint looking current while the stages run again.
-    move(ckpt / "provenance.json")
+    move(ckpt / PROVENANCE_FILE)
     if "assemble" in forgotten:
         for name in ASSEMBLED_FILES:
             move(ckpt / name)

@@ -116,16 +116,17 @@ class NormStats:
                 "slot_mean": list(self.slot_mean), "slot_std": self.slot_std}
 
     def matches(self, other: NormStats, rtol: float = 0.0) -> bool:
-        """Whether every statistic agrees with ``other``'s to within ``rtol`` of its field's largest
-        magnitude (0: exactly). The same dataset encoded on another CPU moves the slot statistics by
-        float rounding (a few 1e-7 here), which must not make weights trained on one refuse the other."""
+        """Whether every statistic agrees with ``other``'s to within ``rtol`` of the field's largest
+        magnitude in either (0: exactly; symmetric; a NaN never matches). The same dataset encoded on
+        another CPU moves the slot statistics by float rounding (a few 1e-7 here), which must not
+        make weights trained on one refuse the other."""
         mine, theirs = self.to_dict(), other.to_dict()
         for name, values in mine.items():
             a, b = np.asarray(values, dtype=np.float64), np.asarray(theirs[name], dtype=np.float64)
             if a.shape != b.shape:
                 return False
-            tolerance = rtol * float(np.abs(a).max(initial=0.0))
-            if np.any(np.abs(a - b) > tolerance):
+            tolerance = rtol * max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)))
+            if not np.all(np.abs(a - b) <= tolerance):
                 return False
         return True
 
