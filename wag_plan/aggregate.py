@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.atomic_io import load_torch_checked, write_json_atomic
+from wag_plan.evaluation.config import PLANNER_NAMES
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.model.checkpoint import PREDICTOR_KIND
 from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
@@ -255,7 +256,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="first train-split problem seed; round k plans on the next --seeds-per-round")
     p.add_argument("--seeds-per-round", type=int, default=d.seeds_per_round)
     p.add_argument("--episodes-per-seed", type=int, default=d.episodes_per_seed)
-    p.add_argument("--planner", default=d.planner, help="the planner whose episodes are recorded (and evaluated)")
+    p.add_argument("--planner", choices=PLANNER_NAMES, default=d.planner,
+                   help="the planner whose episodes are recorded (and evaluated)")
     p.add_argument("--extra-repeat", type=int, default=d.extra_repeat)
     p.add_argument("--epochs-per-round", type=int, default=d.epochs_per_round)
     p.add_argument("--lr-predictor", type=float, default=d.lr_predictor)
