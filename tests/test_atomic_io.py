@@ -33,3 +33,16 @@ def test_a_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
         write_json_atomic(target, {"v": object()})  # not JSON-serialisable: fails mid-write
     assert target.read_text().strip().startswith("{") and '"v": 1' in target.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
+
+
+def test_a_copy_lands_whole_or_not_at_all(tmp_path: Path) -> None:
+    from wag_plan.atomic_io import copy_file_atomic
+
+    source, target = tmp_path / "src.pt", tmp_path / "ckpt" / "wag.pt"
+    source.write_bytes(b"new weights")
+    copy_file_atomic(source, target)
+    assert target.read_bytes() == b"new weights"
+    with pytest.raises(FileNotFoundError):
+        copy_file_atomic(tmp_path / "missing.pt", target)
+    assert target.read_bytes() == b"new weights"  # the failed copy left the old file
+    assert [p.name for p in target.parent.iterdir()] == ["wag.pt"]  # and no temp file

@@ -22,18 +22,18 @@ command lines); rerunning the same command resumes, as `wag-plan reproduce` does
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from wag_plan.atomic_io import load_torch_checked, write_json_atomic
+from wag_plan.atomic_io import copy_file_atomic, load_torch_checked, write_json_atomic
 from wag_plan.evaluation.config import PLANNER_NAMES
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.model.checkpoint import PREDICTOR_KIND
 from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
                                 check_finished_stages, read_json, results_summary, run_stage, versions)
+from wag_plan.training.data import require_slot_cache
 
 DEVICES = ("auto", "cpu", "cuda")  # what every stage's command accepts
 # A finished run folder keeps its rounds: to go on, start a new one from its last checkpoint.
@@ -150,9 +150,7 @@ def assemble_round(checkpoint: Path, out: Path, k: int) -> Path:
     sources = {p.name: p for p in checkpoint.iterdir() if p.is_file() and p.name != PROVENANCE_FILE}
     sources[PREDICTOR_FILES["wag"]] = out / f"ft_r{k}" / "best.pt"
     for name, src in sorted(sources.items()):
-        tmp = target / f".{name}.tmp"
-        shutil.copyfile(src, tmp)
-        tmp.replace(target / name)
+        copy_file_atomic(src, target / name)
     return target
 
 
@@ -203,9 +201,7 @@ def _check_inputs(checkpoint: Path, data: Path) -> None:
         raise FileNotFoundError(f"--data {data} is no dataset (no meta.json): give the expert dataset the "
                                 "checkpoint's predictor was trained on, encoded with its encoder")
     encoder_hash = load_torch_checked(checkpoint / PREDICTOR_FILES["wag"], PREDICTOR_KIND).get("encoder_hash")
-    if not (data / "slots" / str(encoder_hash) / "meta.json").is_file():
-        raise ValueError(f"--data {data} has no slot cache {encoder_hash} (the checkpoint's encoder); run "
-                         f"`wag-plan encode --data {data} --checkpoint {checkpoint / ENCODER_FILE}` first")
+    require_slot_cache(data, str(encoder_hash), "--data", "the checkpoint's encoder", str(checkpoint / ENCODER_FILE))
 
 
 def _record_already_written(stage: Stage, log: StageLog, out: Path) -> bool:

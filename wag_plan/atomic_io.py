@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,17 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     tmp = _temp_sibling(path)
     try:
         tmp.write_bytes(data)
+        _commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def copy_file_atomic(src: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Copy ``src`` to ``path`` atomically (a checkpoint file assembled into a checkpoint folder)."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        shutil.copyfile(src, tmp)
         _commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

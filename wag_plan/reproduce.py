@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import shutil
 import subprocess
 import sys
 import time
@@ -44,7 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from wag_plan.atomic_io import write_json_atomic
+from wag_plan.atomic_io import copy_file_atomic, write_json_atomic
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
 from wag_plan.model.config import MASKING_KINDS, MESSAGE_KINDS
 from wag_plan.training.config import LR_SCHEDULES
@@ -342,9 +341,7 @@ def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
     ckpt.mkdir(parents=True, exist_ok=True)
     for src, name in ((p["encoder"], ENCODER_FILE), (p["predictor_run"] / "best.pt", PREDICTOR_FILES[cfg.predictor]),
                       (p["proposal_run"] / "best.pt", PROPOSAL_FILE)):
-        tmp = ckpt / f".{name}.tmp"
-        shutil.copyfile(src, tmp)
-        tmp.replace(ckpt / name)
+        copy_file_atomic(src, ckpt / name)
     return ckpt
 
 

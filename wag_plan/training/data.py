@@ -51,6 +51,14 @@ def resolve_slots_hash(data_dir: Path, slots_hash: str) -> str:
     return complete[0]
 
 
+def require_slot_cache(data_dir: Path, encoder_hash: str, flag: str, whose: str, encoder: str) -> None:
+    """Refuse a dataset without the complete slot cache of ``encoder_hash``, saying how to make it
+    (``flag``: the option that named the dataset; ``whose``: which encoder that is; ``encoder``: its file)."""
+    if not (data_dir / "slots" / encoder_hash / "meta.json").is_file():
+        raise ValueError(f"{flag} {data_dir} has no slot cache {encoder_hash} ({whose}); run "
+                         f"`wag-plan encode --data {data_dir} --checkpoint {encoder}` with that encoder")
+
+
 def open_slot_cache(data_dir: Path, encoder_hash: str, n_slots: int, slot_dim: int) -> dict[str, np.ndarray]:
     """Memory-mapped slots per split, checked by the encoder stage's own loader (encoder hash,
     dataset fingerprint, row counts, dtype) and against the model's slot shape."""

@@ -31,7 +31,7 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.data import (MixedWindows, SplitWindows, check_resumable_checkpoint, check_trained_on,
-                                    open_slot_cache, read_dataset_meta, resolve_slots_hash)
+                                    open_slot_cache, read_dataset_meta, require_slot_cache, resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -242,10 +242,10 @@ def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: s
 
 
 def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, frameskip: int, stats: NormStats,
-                   n_slots: int, slot_dim: int) -> tuple[MixedWindows, MixedWindows]:
-    """The extra datasets' train windows (each ``extra_repeat`` times) and their val windows, read
-    through the main dataset's slot encoder and normalisation (the extra sets are too small, and
-    too unlike the expert's, to define them)."""
+                   n_slots: int, slot_dim: int) -> tuple[list[tuple[SplitWindows, int]], MixedWindows]:
+    """The extra datasets' train windows as (windows, ``extra_repeat``) sources of the epoch's mix,
+    and their val windows, read through the main dataset's slot encoder and normalisation (the
+    extra sets are too small, and too unlike the expert's, to define them)."""
     if options.extra_repeat < 1:
         raise ValueError(f"--extra-repeat must be >= 1, got {options.extra_repeat}")
     resolved = [Path(path).resolve() for path in options.extra_data]
@@ -255,9 +255,7 @@ def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, fram
     train_parts, val_parts = [], []
     for extra in map(Path, options.extra_data):
         read_dataset_meta(extra)
-        if not (extra / "slots" / encoder_hash / "meta.json").is_file():
-            raise ValueError(f"--extra-data {extra} has no slot cache {encoder_hash} (the encoder of --data's); run "
-                             f"`wag-plan encode --data {extra} --checkpoint ENCODER` with the same encoder")
+        require_slot_cache(extra, encoder_hash, "--extra-data", "the encoder of --data's", "ENCODER")
         slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
         train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
                             options.extra_repeat))
@@ -267,7 +265,7 @@ def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, fram
         if not any(len(windows) for windows, _ in parts):
             raise ValueError(f"--extra-data's {split} splits hold no window of {n_frames} frames at frameskip "
                              f"{frameskip}: record longer or more episodes")
-    return (MixedWindows([part for part in train_parts if len(part[0])]),
+    return ([part for part in train_parts if len(part[0])],
             MixedWindows([part for part in val_parts if len(part[0])]))
 
 
@@ -304,7 +302,7 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     if options.extra_data:
         extra_train, extra_val = _extra_windows(options, encoder_hash, n_frames, model_cfg.frameskip, stats,
                                                 model_cfg.n_slots, model_cfg.slot_dim)
-        epoch_windows = MixedWindows([(train_windows, 1), *extra_train.sources])
+        epoch_windows = MixedWindows([(train_windows, 1), *extra_train])
         if len(extra_val) < ctx.world_size:
             raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
                              f"{ctx.world_size}")
