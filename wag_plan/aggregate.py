@@ -32,7 +32,7 @@ from wag_plan.evaluation.config import PLANNER_NAMES
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.model.checkpoint import PREDICTOR_KIND
 from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
-                                check_finished_stages, read_json, results_summary, run_stage, versions)
+                                check_finished_stages, read_json, require_counts, results_summary, run_stage, versions)
 from wag_plan.training.data import require_slot_cache
 
 DEVICES = ("auto", "cpu", "cuda")  # what every stage's command accepts
@@ -70,9 +70,7 @@ class AggregateConfig:
                   "--epochs-per-round": self.epochs_per_round, "--batch-size": self.batch_size,
                   "--samples": 1 if self.samples is None else self.samples,
                   "--iterations": 1 if self.iterations is None else self.iterations}
-        small = {flag: value for flag, value in counts.items() if value < 1}
-        if small:
-            raise ValueError(f"these must be >= 1: {', '.join(f'{k} {v}' for k, v in small.items())}")
+        require_counts(counts)
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
         if not 0.0 <= self.lr_final <= 1.0:

@@ -54,6 +54,13 @@ PROVENANCE_FILE = "provenance.json"
 ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
 
 
+def require_counts(counts: dict[str, int]) -> None:
+    """Refuse, naming them, the flags among ``counts`` (flag -> value) whose value is below 1."""
+    small = {flag: value for flag, value in counts.items() if value < 1}
+    if small:
+        raise ValueError(f"these must be >= 1: {', '.join(f'{k} {v}' for k, v in small.items())}")
+
+
 @dataclass(frozen=True)
 class ReproduceConfig:
     """Budgets of the shipped run; they fit the whole pipeline into 2.5 hours on 2 CPU cores."""
@@ -125,9 +132,7 @@ class ReproduceConfig:
                   "--proposal-hidden-layers": self.proposal_hidden_layers, "--eval-episodes": self.eval_episodes,
                   "--eval-samples": 1 if self.eval_samples is None else self.eval_samples,
                   "--eval-iterations": 1 if self.eval_iterations is None else self.eval_iterations}
-        small = {flag: value for flag, value in counts.items() if value < 1}
-        if small:
-            raise ValueError(f"these must be >= 1: {', '.join(f'{k} {v}' for k, v in small.items())}")
+        require_counts(counts)
         if self.encoder_minutes <= 0 or self.predictor_minutes <= 0:
             raise ValueError(f"--encoder-minutes and --predictor-minutes must be > 0, got {self.encoder_minutes} "
                              f"and {self.predictor_minutes}")
