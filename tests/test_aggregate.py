@@ -118,3 +118,34 @@ def test_a_checkpoint_without_a_predictor_or_data_is_refused(trained_checkpoint:
     with pytest.raises(SystemExit):
         main([*_command(data, ckpt, tmp_path / "out"), "--device", "cuda:0"])  # the stages take auto|cpu|cuda
     assert not (tmp_path / "out").exists()
+
+
+def test_a_run_goes_on_from_another_with_its_recordings(trained_checkpoint: tuple[Path, Path], tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+    data, ckpt = trained_checkpoint
+    first = tmp_path / "first"
+    assert main(_command(data, ckpt, first, rounds=1)) == 0
+    # Round 2, as a run of its own: from the first run's checkpoint, its problems' seeds past the first's,
+    # trained on the first run's recorded set and its own.
+    second = tmp_path / "second"
+    assert main([*_command(data, first / "ckpt_r1", second, rounds=1), "--first-seed", "101",
+                 "--prior-recordings", str(first / "rec_r1")]) == 0
+    log = json.loads((second / "ft_r1" / "log.json").read_text())["data"]
+    assert log["extra_data"] == [str(first / "rec_r1"), str(second / "rec_r1")]
+    assert log["init_from"] == str(first / "ckpt_r1" / "wag.pt")
+    provenance = json.loads((second / "ckpt_r1" / "provenance.json").read_text())
+    assert provenance["config"]["prior_recordings"] == [str(first / "rec_r1")]
+    capsys.readouterr()
+    # Refused up front: a folder that is no recorded set, one without the encoder's slots, one named twice.
+    for prior, message in ((tmp_path / "nowhere", "is no recorded dataset"),
+                           (first / "rec_r1", "names a set twice")):
+        args = [str(prior)] * (2 if message == "names a set twice" else 1)
+        assert main([*_command(data, first / "ckpt_r1", tmp_path / "third", rounds=1),
+                     "--prior-recordings", *args]) == 2
+        assert message in capsys.readouterr().err
+    unencoded = tmp_path / "unencoded"
+    shutil.copytree(first / "rec_r1", unencoded, ignore=shutil.ignore_patterns("slots"))
+    assert main([*_command(data, first / "ckpt_r1", tmp_path / "third", rounds=1),
+                 "--prior-recordings", str(unencoded)]) == 2
+    assert "--prior-recordings" in capsys.readouterr().err
+    assert not (tmp_path / "third").exists()

@@ -13,7 +13,10 @@ round here trains the predictor on what the planner actually does:
               rec_r1 .. rec_rK`, `--extra-repeat`), best.pt still chosen on the expert val split;
   assemble-rK OUT/ckpt_rK: the starting checkpoint with that best.pt as its predictor;
 
-then `evaluate` runs the published protocol on the last round's checkpoint. The record stage's
+then `evaluate` runs the published protocol on the last round's checkpoint. To go on from a
+finished run, start another --out from its last checkpoint with ``--prior-recordings`` naming its
+recorded sets (and ``--first-seed`` past its problems): every round then also trains on those.
+The record stage's
 success rate is each round's model measured on fresh train-split problems: the trend over the
 rounds, free. Every stage is an ordinary `wag-plan` command (`OUT/stages.json` holds their
 command lines); rerunning the same command resumes, as `wag-plan reproduce` does.
@@ -37,7 +40,8 @@ from wag_plan.training.data import require_slot_cache
 
 DEVICES = ("auto", "cpu", "cuda")  # what every stage's command accepts
 # A finished run folder keeps its rounds: to go on, start a new one from its last checkpoint.
-NEW_RUN_HINT = ("start another --out with --checkpoint OUT/ckpt_rK to go on from a finished run "
+NEW_RUN_HINT = ("start another --out with --checkpoint OUT/ckpt_rK --prior-recordings OUT/rec_r1 .. OUT/rec_rK "
+                "to go on from a finished run "
                 "(stage {stage} cannot change in this one)")
 
 
@@ -57,6 +61,8 @@ class AggregateConfig:
     lr_action: float = 1e-4
     lr_final: float = 0.05
     eval_seeds: tuple[int, ...] = (0, 1, 2)
+    # Recorded sets of an earlier run (encoded with the same encoder), trained on in every round.
+    prior_recordings: tuple[str, ...] = ()
     # None keeps the protocol's CEM budget (300 / 30 / 30); smaller values are for quick tests.
     samples: int | None = None
     iterations: int | None = None
@@ -73,6 +79,8 @@ class AggregateConfig:
         require_counts(counts)
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
+        if len(set(self.prior_recordings)) != len(self.prior_recordings):
+            raise ValueError(f"--prior-recordings names a set twice: {list(self.prior_recordings)}")
         if not 0.0 <= self.lr_final <= 1.0:
             raise ValueError(f"--lr-final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
         if self.device not in DEVICES:
@@ -125,7 +133,8 @@ def aggregate_stages(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Pa
             Stage(f"encode-r{k}", ["encode", "--data", str(rec), "--checkpoint", str(encoder), *_common(cfg)]),
             Stage(f"train-r{k}", ["train", "--data", str(data), "--predictor", "wag", "--out", str(run),
                                   "--init-from", str(previous),
-                                  "--extra-data", *[str(out / f"rec_r{j}") for j in range(1, k + 1)],
+                                  "--extra-data", *cfg.prior_recordings,
+                                  *[str(out / f"rec_r{j}") for j in range(1, k + 1)],
                                   "--extra-repeat", str(cfg.extra_repeat), "--epochs", str(cfg.epochs_per_round),
                                   "--batch-size", str(cfg.batch_size), "--lr-schedule", "cosine",
                                   "--lr-final", str(cfg.lr_final), "--lr-predictor", str(cfg.lr_predictor),
@@ -189,8 +198,8 @@ def round_summary(cfg: AggregateConfig, out: Path) -> dict[str, Any]:
                                                                     "seeds", "wall_time_s")}}
 
 
-def _check_inputs(checkpoint: Path, data: Path) -> None:
-    """Refuse, before hours of planning, a checkpoint folder or dataset the rounds cannot use."""
+def _check_inputs(checkpoint: Path, data: Path, prior_recordings: tuple[str, ...] = ()) -> None:
+    """Refuse, before hours of planning, a checkpoint folder or datasets the rounds cannot use."""
     for name in (ENCODER_FILE, PREDICTOR_FILES["wag"], "episodes.npz"):
         if not (checkpoint / name).is_file():
             raise FileNotFoundError(f"--checkpoint {checkpoint} lacks {name}: give a WaG checkpoint folder "
@@ -199,7 +208,11 @@ def _check_inputs(checkpoint: Path, data: Path) -> None:
         raise FileNotFoundError(f"--data {data} is no dataset (no meta.json): give the expert dataset the "
                                 "checkpoint's predictor was trained on, encoded with its encoder")
     encoder_hash = load_torch_checked(checkpoint / PREDICTOR_FILES["wag"], PREDICTOR_KIND).get("encoder_hash")
-    require_slot_cache(data, str(encoder_hash), "--data", "the checkpoint's encoder", str(checkpoint / ENCODER_FILE))
+    for flag, folder in (("--data", data), *(("--prior-recordings", Path(p)) for p in prior_recordings)):
+        if flag != "--data" and not (folder / "meta.json").is_file():
+            raise FileNotFoundError(f"--prior-recordings {folder} is no recorded dataset (no meta.json): give the "
+                                    "rec_rK folders of an earlier `wag-plan aggregate` run")
+        require_slot_cache(folder, str(encoder_hash), flag, "the checkpoint's encoder", str(checkpoint / ENCODER_FILE))
 
 
 def _record_already_written(stage: Stage, log: StageLog, out: Path) -> bool:
@@ -212,7 +225,7 @@ def _record_already_written(stage: Stage, log: StageLog, out: Path) -> bool:
 
 def run(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Path, command: list[str]) -> dict[str, Any]:
     """Run (or resume) every round, then the final evaluation; returns ``round_summary``."""
-    _check_inputs(checkpoint, data)
+    _check_inputs(checkpoint, data, cfg.prior_recordings)
     log = StageLog(out / STAGES_FILE)
     stages = aggregate_stages(cfg, checkpoint, data, out)
     check_finished_stages(stages, log, out, hint=NEW_RUN_HINT)
@@ -259,6 +272,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr-action", type=float, default=d.lr_action)
     p.add_argument("--lr-final", type=float, default=d.lr_final)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(d.eval_seeds))
+    p.add_argument("--prior-recordings", nargs="+", default=[], metavar="DIR",
+                   help="recorded sets of an earlier run (its OUT/rec_rK, encoded with this checkpoint's "
+                        "encoder), trained on in every round: to go on from a finished run's last checkpoint")
     p.add_argument("--samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default: the protocol's 30)")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -273,7 +289,8 @@ def _main(args: argparse.Namespace) -> int:
                               episodes_per_seed=args.episodes_per_seed, planner=args.planner,
                               extra_repeat=args.extra_repeat, epochs_per_round=args.epochs_per_round,
                               lr_predictor=args.lr_predictor, lr_proprio=args.lr_proprio, lr_action=args.lr_action,
-                              lr_final=args.lr_final, eval_seeds=tuple(args.eval_seeds), samples=args.samples,
+                              lr_final=args.lr_final, eval_seeds=tuple(args.eval_seeds),
+                              prior_recordings=tuple(str(p) for p in args.prior_recordings), samples=args.samples,
                               iterations=args.iterations, batch_size=args.batch_size, device=args.device,
                               threads=args.threads)
         summary = run(cfg, args.checkpoint, args.data, args.out, ["wag-plan", *sys.argv[1:]])

@@ -33,7 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "gradient refinement through the world model); or the model-free lower bounds random "
                         "(random actions) and noop (zero relative actions)")
     p.add_argument("--model", choices=MODEL_NAMES, default="wag",
-                   help="wag | cjepa (latent world models) | oracle (the true simulator, privileged)")
+                   help="wag | cjepa (latent world models) | oracle (the true simulator, privileged) | "
+                        "oracle-latent (the true simulator's frames, encoded and scored with the checkpoint's "
+                        "encoder and latent cost: what a perfect predictor would reach; privileged, slow)")
     p.add_argument("--samples", type=int, default=None,
                    help=f"planner samples (default {_DEFAULT_BUDGET.num_samples}; oracle {ORACLE_PLANNER.num_samples})")
     p.add_argument("--elites", type=int, default=None,

@@ -15,7 +15,10 @@ from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
 PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-grad", "cem-policy", "cem-policy-grad",
                                   "icem-policy", "policy", "random", "noop")
-MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle")
+MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle", "oracle-latent")
+# Models that plan with the true simulator (privileged baselines): the oracle scores the true
+# outcome's state, the latent oracle its rendered frame's latents (evaluation.true_dynamics).
+SIMULATOR_MODELS: tuple[str, ...] = ("oracle", "oracle-latent")
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
 # Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):
@@ -134,7 +137,7 @@ PROPOSAL_CEM_PLANNER = PlannerConfig(init_std=0.5)
 def default_budget(model: str, planner: str) -> PlannerConfig:
     """The budget a run gets when no flag changes it: the published 300 / 30 / 30 or the oracle's
     smaller one, with CEM-from-the-policy's narrower start."""
-    base = ORACLE_PLANNER if model == "oracle" else PlannerConfig()
+    base = ORACLE_PLANNER if model in SIMULATOR_MODELS else PlannerConfig()
     if planner in PROPOSAL_PLANNERS:  # ("policy" runs no search: the budget goes unused)
         return dataclasses.replace(base, init_std=PROPOSAL_CEM_PLANNER.init_std)
     return base
@@ -276,4 +279,5 @@ def config_dict(*configs: Any) -> dict[str, Any]:
 
 __all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "GRADIENT_PLANNERS",
            "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "ProposalQueryConfig", "OracleCostConfig",
-           "RuntimeConfig", "ROLLOUT_PRECISIONS", "PLANNER_NAMES", "MODEL_NAMES", "MODEL_FREE_PLANNERS", "config_dict"]
+           "RuntimeConfig", "ROLLOUT_PRECISIONS", "PLANNER_NAMES", "MODEL_NAMES", "SIMULATOR_MODELS", "MODEL_FREE_PLANNERS",
+           "config_dict"]

@@ -22,7 +22,7 @@ from wag_plan.evaluation.agents import PlannerFactory, plan_seed
 from wag_plan.evaluation.config import OracleCostConfig, ProtocolConfig
 from wag_plan.evaluation.cost_trace import CostTrace
 from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
-from wag_plan.evaluation.simulate import rollout_costs
+from wag_plan.evaluation.simulate import rollout_costs, rollout_states
 
 
 class SimulatorPool:
@@ -35,18 +35,26 @@ class SimulatorPool:
     def costs(self, snapshots: np.ndarray, goals: np.ndarray, actions_rel: np.ndarray,
               cost: OracleCostConfig) -> np.ndarray:
         """(P, 10), (P, 7), (P, N, T, 2) -> (P, N)."""
-        args = (cost.pos_scale_px, cost.angle_scale_rad, cost.cost_over)
-        p = len(snapshots)
+        return self._map(rollout_costs, (snapshots, goals, actions_rel), cost.pos_scale_px, cost.angle_scale_rad,
+                         cost.cost_over)
+
+    def states(self, snapshots: np.ndarray, actions_rel: np.ndarray, every_step: bool) -> np.ndarray:
+        """(P, 10), (P, N, T, 2) -> (P, N, T or 1, 7) observation states (``rollout_states`` with the
+        agent's velocity), split over the workers by problem."""
+        return self._map(rollout_states, (snapshots, actions_rel), every_step, True)
+
+    def _map(self, fn: Any, per_problem: tuple[np.ndarray, ...], *shared: Any) -> np.ndarray:
+        """``fn(*per_problem, *shared)``, the per-problem arrays (first axis P) split over the workers."""
+        p = len(per_problem[0])
         if self.workers == 1 or p < 2:
-            return rollout_costs(snapshots, goals, actions_rel, *args)
+            return fn(*per_problem, *shared)
         if self._pool is None:
             # fork (as torch's DataLoader workers): the workers run only numpy and pymunk, never
             # torch, and fork needs no importable __main__ (spawn would re-run a calling script).
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method))
         parts = np.array_split(np.arange(p), min(self.workers, p))
-        futures = [self._pool.submit(rollout_costs, snapshots[ix], goals[ix], actions_rel[ix], *args)
-                   for ix in parts]
+        futures = [self._pool.submit(fn, *(a[ix] for a in per_problem), *shared) for ix in parts]
         return np.concatenate([f.result() for f in futures])
 
     def close(self) -> None:

@@ -14,7 +14,8 @@ import torch
 from wag_plan.device import apply_threads, resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
 from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
-                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, LatentCostConfig, OracleCostConfig,
+                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, SIMULATOR_MODELS, LatentCostConfig,
+                                        OracleCostConfig,
                                         PlannerConfig, ProposalQueryConfig, ProtocolConfig, RuntimeConfig,
                                         default_budget)
 from wag_plan.evaluation.costs import LatentCost
@@ -27,6 +28,7 @@ from wag_plan.evaluation.oracle import OracleAgent
 from wag_plan.evaluation.planning import make_planner
 from wag_plan.evaluation.report import format_table, overall_summary, seed_summary
 from wag_plan.evaluation.store import ResultStore, file_digest
+from wag_plan.evaluation.true_dynamics import TrueDynamicsLatentAgent
 
 HISTORY_PADDING = ("episode start: missing history frames repeat the start frame, missing actions are the "
                    "zero relative action (the agent stood still), z-scored by the model; the repeated frames "
@@ -75,7 +77,7 @@ class EvaluateOptions:
             raise ValueError("give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds repeat: {self.seeds}")
-        if self.ensemble and (self.model == "oracle" or self.planner in MODEL_FREE_PLANNERS):
+        if self.ensemble and (self.model in SIMULATOR_MODELS or self.planner in MODEL_FREE_PLANNERS):
             raise ValueError(f"--ensemble averages the latent cost of several predictors, but --model {self.model} "
                              f"--planner {self.planner} scores no plan with a latent model; drop --ensemble")
         if self.rollout_precision not in ROLLOUT_PRECISIONS:
@@ -115,12 +117,12 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         header.update(model="none", planner_budget="none", observation="none",
                       random_actions={"mean": mean.tolist(), "std": std.tolist()})
         return RandomAgent(protocol, mean, std), header, digests
-    if opts.planner in GRADIENT_PLANNERS and opts.model == "oracle":
-        raise ValueError(f"--planner {opts.planner} differentiates through the world model; the oracle's "
+    if opts.planner in GRADIENT_PLANNERS and opts.model in SIMULATOR_MODELS:
+        raise ValueError(f"--planner {opts.planner} differentiates through the world model; the {opts.model}'s "
                          "simulator is not differentiable (use --planner cem or cem-policy)")
-    if opts.planner == "policy" and opts.model == "oracle":
-        raise ValueError("--planner policy executes the proposal policy without a model; run it with --model wag "
-                         "(--model oracle takes --planner cem-policy: CEM in the simulator from the policy)")
+    if opts.planner == "policy" and opts.model in SIMULATOR_MODELS:
+        raise ValueError(f"--planner policy executes the proposal policy without a model; run it with --model wag "
+                         f"(--model {opts.model} takes --planner cem-policy: CEM in the simulator from the policy)")
     budget = opts.planner_config or default_budget(opts.model, opts.planner)
     if opts.planner == "policy":
         header.update(planner_budget="none (the proposal policy's actions, no search)")
@@ -152,6 +154,18 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         agent = OracleAgent(factory, protocol, mean, std, oracle_cost, workers=opts.runtime.workers,
                             start_from=start_from)
         return agent, header, digests
+    if opts.model == "oracle-latent":
+        agent, latent_header, digests = _latent_agent(opts, bundle, "wag", with_planner=True, factory=factory,
+                                                      true_dynamics=True)
+        header.update(latent_header)
+        header.update(model="oracle-latent", observation="simulator (privileged baseline)",
+                      oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
+                                   "snapshot; each candidate's simulated frame is rendered, encoded by the "
+                                   "checkpoint's encoder and scored by the latent cost against the goal image's "
+                                   "latents (the predictor is not used)"
+                                   + ("; reduced sample budget (the simulator and the encoder are slow)"
+                                      if budget != PlannerConfig() else "")))
+        return agent, header, digests
     agent, latent_header, digests = _latent_agent(opts, bundle, opts.model, with_planner=opts.planner != "policy",
                                                   factory=factory)
     header.update(latent_header)
@@ -174,9 +188,11 @@ def _cost_header(cost: LatentCostConfig | OracleCostConfig) -> dict[str, Any]:
 
 
 def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str, with_planner: bool,
-                  factory: Any = None) -> tuple[LatentPlanningAgent, dict[str, Any], dict[str, str]]:
+                  factory: Any = None,
+                  true_dynamics: bool = False) -> tuple[LatentPlanningAgent, dict[str, Any], dict[str, str]]:
     """The latent world-model agent of the checkpoint (its proposal loaded for the proposal planners),
-    its header entries and the digests of its files."""
+    its header entries and the digests of its files; with ``true_dynamics`` the latent oracle, which
+    plans with the checkpoint's encoder and cost on the simulator's frames instead of the predictor."""
     protocol = opts.protocol
     header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
@@ -206,8 +222,12 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
             header.update(proposal_query=dataclasses.asdict(opts.proposal_query))
     latent_cost = LatentCost(opts.cost)
     latent_cost.check_slots(model.predictor.config.n_slots)
-    agent = LatentPlanningAgent(model, factory if with_planner else None, latent_cost,
-                                protocol, opts.runtime, name=model_name, proposal=proposal)
+    if true_dynamics:
+        agent: LatentPlanningAgent = TrueDynamicsLatentAgent(model, factory, latent_cost, protocol, bundle.render_size,
+                                                             bundle.with_target, opts.runtime, proposal)
+    else:
+        agent = LatentPlanningAgent(model, factory if with_planner else None, latent_cost,
+                                    protocol, opts.runtime, name=model_name, proposal=proposal)
     return agent, header, digests
 
 

@@ -9,18 +9,21 @@ from envs.physics import PushTWorld
 from envs.pusht_env import RELATIVE_ACTION_SCALE
 
 
-def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: bool = True) -> np.ndarray:
+def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: bool = True,
+                   with_velocity: bool = False) -> np.ndarray:
     """Observation states of every candidate after each step (or, ``every_step=False``, the last).
 
     snapshots: (P, 10) start snapshots; actions_rel: (P, N, T, 2) relative actions.
-    Returns (P, N, T or 1, 5): agent x, y, block x, y, angle (unwrapped) after steps 1..T (or T).
+    Returns (P, N, T or 1, 5): agent x, y, block x, y, angle (unwrapped) after steps 1..T (or T);
+    with ``with_velocity`` (P, N, T or 1, 7), the agent's vx, vy appended (what a frame's proprio reads).
 
     Each candidate runs in a freshly built world: reusing one would carry
     pymunk's cached contact impulses from one candidate into the next, making
     costs depend on evaluation order (and so on how work is split over workers).
     """
     p, n, steps, _ = actions_rel.shape
-    out = np.empty((p, n, steps if every_step else 1, 5))
+    width = 7 if with_velocity else 5  # the snapshot's first 7 values are the observation layout
+    out = np.empty((p, n, steps if every_step else 1, width))
     for i in range(p):
         for j in range(n):
             world = PushTWorld()
@@ -30,9 +33,9 @@ def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: b
                 px, py = agent.position
                 world.step_to_target(px + RELATIVE_ACTION_SCALE * float(a[0]), py + RELATIVE_ACTION_SCALE * float(a[1]))
                 if every_step:  # reading the state costs ~12% of a step: only when it is used
-                    out[i, j, k] = world.get_sim_state()[:5]
+                    out[i, j, k] = world.get_sim_state()[:width]
             if not every_step:
-                out[i, j, 0] = world.get_sim_state()[:5]
+                out[i, j, 0] = world.get_sim_state()[:width]
     return out
 
 
