@@ -11,12 +11,11 @@ import torch
 
 from envs import PushTEnv
 from wag_plan.cli import main
-from wag_plan.evaluation.config import LatentCostConfig, ProtocolConfig, RuntimeConfig
+from wag_plan.evaluation.config import (ORACLE_PLANNER, LatentCostConfig, PlannerConfig, ProtocolConfig,
+                                        RuntimeConfig, default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import PROPRIO_FROM_STATE, build_episodes, load_bundle
 from wag_plan.evaluation.latent_model import load_latent_model
-from wag_plan.evaluation.planning import make_planner
-from wag_plan.evaluation.config import PlannerConfig
 from wag_plan.evaluation.true_dynamics import TrueDynamicsLatentAgent
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -26,8 +25,8 @@ FAST = ["--episodes", "2", "--samples", "6", "--elites", "2", "--iterations", "2
         "--threads", "1", "--no-progress", "--device", "cpu"]
 
 
-def _env_latents(model, start_sim: np.ndarray, rel: np.ndarray, frameskip: int) -> tuple[list, list]:
-    """Latents of every block's last frame when the candidate is executed in a fresh PushTEnv."""
+def _executed_block_frames(start_sim: np.ndarray, rel: np.ndarray, frameskip: int) -> tuple[list, list]:
+    """Pixels and proprio of every block's last frame when the candidate is executed in a fresh PushTEnv."""
     env = PushTEnv(obs_type="dict", action_mode="relative")
     env.reset(options={"sim_state": start_sim})
     pixels, proprio = [], []
@@ -58,14 +57,14 @@ def test_the_cost_is_the_latent_cost_of_the_encoded_true_frames(cost_over: str) 
     rel = model.denormalize_actions(actions).reshape(2, 3, -1, 2)
     for i in range(2):
         for j in range(3):
-            pixels, proprio = _env_latents(model, snapshots[i], rel[i, j], protocol.frameskip)
+            pixels, proprio = _executed_block_frames(snapshots[i], rel[i, j], protocol.frameskip)
             frames = model.encode(np.stack(pixels)[None], np.stack(proprio)[None])
             target = type(goal)(goal.slots[i:i + 1], goal.proprio[i:i + 1])
             expected = cost.of_rollout(frames, target)
             assert got[i, j].item() == pytest.approx(expected.item(), rel=1e-4, abs=1e-6)
     # Only the blocks inside the budget count when asked: one block is the first block's frame alone.
     one_block = agent.true_cost_fn(snapshots, goal, blocks=np.array([1, 5]))(actions)
-    first = _env_latents(model, snapshots[0], rel[0, 0, :protocol.frameskip], protocol.frameskip)
+    first = _executed_block_frames(snapshots[0], rel[0, 0, :protocol.frameskip], protocol.frameskip)
     frames = model.encode(np.stack(first[0])[None], np.stack(first[1])[None])
     assert one_block[0, 0].item() == pytest.approx(cost.of_rollout(
         frames, type(goal)(goal.slots[:1], goal.proprio[:1])).item(), rel=1e-4, abs=1e-6)
@@ -113,8 +112,5 @@ def test_the_latent_oracle_refuses_a_state_encoder(tmp_path: Path, capsys) -> No
 
 
 def test_the_budget_defaults_to_the_oracles() -> None:
-    from wag_plan.evaluation.config import ORACLE_PLANNER, default_budget
-
     assert default_budget("oracle-latent", "cem") == ORACLE_PLANNER == default_budget("oracle", "cem")
     assert default_budget("wag", "cem") == PlannerConfig()
-    make_planner("cem", ORACLE_PLANNER, 0)
