@@ -12,6 +12,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -54,49 +56,42 @@ def _commit(tmp: Path, path: Path) -> None:
         os.close(folder)
 
 
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
-    path = Path(path)
-    tmp = _temp_sibling(path)
+@contextmanager
+def _replacing(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling of ``path`` to write; on a clean exit it replaces ``path``
+    (``_commit``); on any exit it is removed, so an error leaves no temp file behind."""
+    target = Path(path)
+    tmp = _temp_sibling(target)
     try:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-        _commit(tmp, path)
+        yield tmp
+        _commit(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    with _replacing(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
 def save_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
     """Save one array as ``.npy`` atomically (loadable with ``mmap_mode``)."""
-    path = Path(path)
-    tmp = _temp_sibling(path)
-    try:
+    with _replacing(path) as tmp:
         with open(tmp, "wb") as f:
             np.save(f, array)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (an encoded image, say)."""
-    path = Path(path)
-    tmp = _temp_sibling(path)
-    try:
+    with _replacing(path) as tmp:
         tmp.write_bytes(data)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def copy_file_atomic(src: str | os.PathLike, path: str | os.PathLike) -> None:
     """Copy ``src`` to ``path`` atomically (a checkpoint file assembled into a checkpoint folder)."""
-    path = Path(path)
-    tmp = _temp_sibling(path)
-    try:
+    with _replacing(path) as tmp:
         shutil.copyfile(src, tmp)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_png_atomic(path: str | os.PathLike, image_bgr: np.ndarray) -> None:
@@ -111,14 +106,9 @@ def write_png_atomic(path: str | os.PathLike, image_bgr: np.ndarray) -> None:
 
 def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """``np.savez`` (or ``savez_compressed``) of ``arrays`` to ``path`` atomically."""
-    path = Path(path)
-    tmp = _temp_sibling(path)
-    try:
+    with _replacing(path) as tmp:
         with open(tmp, "wb") as f:
             (np.savez_compressed if compressed else np.savez)(f, **arrays)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def save_torch_atomic(path: str | os.PathLike, obj: dict[str, Any]) -> None:
@@ -126,13 +116,8 @@ def save_torch_atomic(path: str | os.PathLike, obj: dict[str, Any]) -> None:
     plain Python containers, strings and numbers so it loads with ``weights_only``."""
     import torch  # here, not at the top: dataset workers write files without loading torch
 
-    path = Path(path)
-    tmp = _temp_sibling(path)
-    try:
+    with _replacing(path) as tmp:
         torch.save(obj, tmp)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def load_torch_checked(path: str | os.PathLike, kind: str) -> dict[str, Any]:

@@ -34,6 +34,8 @@ HISTORY_PADDING = ("episode start: missing history frames repeat the start frame
                    "zero relative action (the agent stood still), z-scored by the model; the repeated frames "
                    "keep the start's proprio, velocity included, so a moving start is padded with a history "
                    "no still agent would give")
+# How both simulator models plan (the start of their results' oracle_note, part of the resume fingerprint).
+SIMULATOR_PLANNING = "plans with the TRUE simulator on private worlds restored from the current snapshot"
 GOAL_REPLAY = ("goal = the recorded start snapshot restored exactly, then the goal_offset (25) recorded absolute targets "
                "(action_abs, the values the collector executed) replayed in an absolute-mode env; goal image "
                "rendered from it at the dataset's render settings, goal proprio from its state")
@@ -139,8 +141,7 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         oracle_cost = OracleCostConfig(cost_over=opts.cost.cost_over, within_budget=opts.cost.within_budget)
         header.update(model="oracle", observation="simulator (privileged baseline)",
                       oracle_cost=_cost_header(oracle_cost),
-                      oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
-                                   "snapshot; cost = pos_error/20 + angle_error/(pi/9) at the "
+                      oracle_note=(SIMULATOR_PLANNING + "; cost = pos_error/20 + angle_error/(pi/9) at the "
                                    + ("last step" if oracle_cost.cost_over == "last" else "best step")
                                    + ("; reduced sample budget (the simulator is slow)" if budget != PlannerConfig()
                                       else "")))
@@ -159,8 +160,7 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
                                                       true_dynamics=True)
         header.update(latent_header)
         header.update(model="oracle-latent", observation="simulator (privileged baseline)",
-                      oracle_note=("plans with the TRUE simulator on private worlds restored from the current "
-                                   "snapshot; each candidate's simulated frame is rendered, encoded by the "
+                      oracle_note=(SIMULATOR_PLANNING + "; each candidate's simulated frame is rendered, encoded by the "
                                    "checkpoint's encoder and scored by the latent cost against the goal image's "
                                    "latents (the predictor is not used)"
                                    + ("; reduced sample budget (the simulator and the encoder are slow)"
