@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.training.command",
     "wag_plan.model.probe",
     "wag_plan.proposal.training",
+    "wag_plan.proposal.label_command",
     "wag_plan.evaluation.cli",
     "wag_plan.evaluation.exploitation",
     "wag_plan.evaluation.cost_trace",

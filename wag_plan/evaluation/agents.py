@@ -123,7 +123,7 @@ class LatentPlanningAgent:
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
 
-    def _encode(self, request: PlanRequest) -> tuple[LatentState, Tensor, LatentState]:
+    def encode_request(self, request: PlanRequest) -> tuple[LatentState, Tensor, LatentState]:
         """History latents (n, T_h, ...), z-scored history actions (n, T_h - 1, 2 f), goal latents (n, ...)."""
         th = self.model.history_len
         hist_state = request.history_state[:, -th:] if self.observes_state else None
@@ -205,7 +205,7 @@ class LatentPlanningAgent:
     def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
         proto = self.protocol
         with torch.inference_mode():
-            history, hist_actions, goal = self._encode(request)
+            history, hist_actions, goal = self.encode_request(request)
             if self.proposal is None:
                 init = torch.zeros(request.n, proto.horizon, proto.action_dim, device=self.model.device)
             else:

@@ -83,7 +83,7 @@ def _model_views(agent: Any, outcome: SeedOutcome, i: int, protocol: ProtocolCon
         for plan, t in zip(tr.plans, tr.plan_steps):
             req = build_request(outcome.traces, [i], t, protocol, outcome.goal_pixels, goals,
                                 protocol.budget_steps - t, model.observes_state)
-            history, hist_actions, _ = agent._encode(req)
+            history, hist_actions, _ = agent.encode_request(req)
             steps = plan.shape[0] // protocol.frameskip
             tokens = model.normalize_actions(plan[: steps * protocol.frameskip].reshape(1, steps, protocol.frameskip, 2))
             predicted.append(model.rollout(history, hist_actions, tokens).slots[0])  # (H, S, D)

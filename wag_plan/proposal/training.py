@@ -5,16 +5,22 @@ one trajectory: input = its first frame's latents and its last frame's (the
 goal), target = the recorded action blocks between them (z-scored), loss =
 MSE. The best-validation checkpoint is kept (``OUT/best.pt``, what
 ``evaluate`` loads as ``CHECKPOINT/proposal.pt``); ``OUT/last.pt`` resumes.
+
+``--labels DIR`` adds the teacher-labelled states of ``wag-plan label-proposal``
+(DAgger, ``proposal.dagger``) to every epoch, ``--labels-repeat`` times each, as
+batches of their own; ``--init-from`` starts from a trained policy's weights.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -23,8 +29,8 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
 from wag_plan.proposal.policy import (PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint,
                                      saved_proposal_config)
-from wag_plan.training.data import (SplitWindows, check_resumable_checkpoint, open_slot_cache, read_dataset_meta,
-                                    resolve_slots_hash)
+from wag_plan.training.data import (INIT_FROM_STATS_RTOL, SplitWindows, check_resumable_checkpoint, check_trained_on,
+                                    open_slot_cache, read_dataset_meta, resolve_slots_hash)
 from wag_plan.device import apply_threads, resolve_device
 from wag_plan.training.distributed import epoch_batches, validation_batches
 
@@ -36,9 +42,12 @@ class ProposalTrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     seed: int = 0
+    # Times each teacher label (--labels) appears per epoch: a few thousand labels against
+    # hundreds of thousands of expert windows would otherwise barely move the policy.
+    labels_repeat: int = 1
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.weight_decay < 0:
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.weight_decay < 0 or self.labels_repeat < 1:
             raise ValueError(f"invalid proposal training config: {self}")
 
 
@@ -61,6 +70,29 @@ def _loss(policy: ProposalPolicy, batch: WindowBatch, blocks_to_goal: torch.Tens
         goal_slots, goal_proprio = batch.slots[rows, blocks_to_goal], batch.proprio[rows, blocks_to_goal]
     predicted = policy(batch.slots[:, 0], batch.proprio[:, 0], goal_slots, goal_proprio, blocks_to_goal)
     return _block_mse(predicted, batch.actions, blocks_to_goal)
+
+
+def _label_loss(policy: ProposalPolicy, labels: dict[str, torch.Tensor], ids: np.ndarray) -> torch.Tensor:
+    """MSE of the policy's leading blocks against the teacher's, at the states the policy reached;
+    a block past the one the goal was due in (blocks_to_goal) is not scored, as for the expert."""
+    rows = torch.as_tensor(ids, dtype=torch.int64, device=labels["slots"].device)
+    k = labels["blocks_to_goal"][rows]
+    told = k if policy.config.horizon_conditioned else None
+    predicted = policy(labels["slots"][rows], labels["proprio"][rows], labels["goal_slots"][rows],
+                       labels["goal_proprio"][rows], told)
+    target = labels["actions"][rows]
+    return _block_mse(predicted[:, :target.shape[1]], target, k)
+
+
+def _epoch_schedule(n_windows: int, n_labels: int, cfg: ProposalTrainConfig, epoch: int) -> list[tuple[str, np.ndarray]]:
+    """The epoch's batches, ("expert", window ids) and ("labels", label ids), in a seeded order."""
+    schedule = [("expert", ids) for ids in epoch_batches(n_windows, cfg.batch_size, cfg.seed, epoch)]
+    if n_labels:
+        repeated = np.random.default_rng([cfg.seed, epoch, 1]).permutation(np.tile(np.arange(n_labels), cfg.labels_repeat))
+        schedule += [("labels", repeated[i:i + cfg.batch_size]) for i in range(0, len(repeated), cfg.batch_size)]
+        order = np.random.default_rng([cfg.seed, epoch, 2]).permutation(len(schedule))
+        schedule = [schedule[i] for i in order]
+    return schedule
 
 
 def _blocks_to_goal(policy: ProposalPolicy, ids: torch.Tensor | list[int], random: bool,
@@ -92,8 +124,12 @@ def _validate(policy: ProposalPolicy, windows: SplitWindows, batch_size: int,
 
 def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = ProposalTrainConfig(),
                    model_cfg: ProposalConfig = ProposalConfig(), slots_hash: str = "auto", device: str = "cpu",
-                   resume: bool = False, max_minutes: float | None = None, progress: bool = True) -> dict[str, Any]:
-    """Train; returns the log header with ``best_val_loss``, ``best_epoch``, ``history``."""
+                   resume: bool = False, max_minutes: float | None = None, progress: bool = True,
+                   labels: tuple[Path, ...] = (), init_from: Path | None = None) -> dict[str, Any]:
+    """Train; returns the log header with ``best_val_loss``, ``best_epoch``, ``history``.
+
+    labels: ``wag-plan label-proposal`` output directories mixed into every epoch; init_from: a
+    proposal checkpoint (same config, same slot statistics) whose weights the run starts from."""
     from tqdm import tqdm
 
     started = time.monotonic()
@@ -109,8 +145,12 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     if len(train_w) < cfg.batch_size or len(val_w) == 0:
         raise ValueError(f"{data_dir}: {len(train_w)} train / {len(val_w)} val windows of {n_frames} frames; need "
                          f">= one batch ({cfg.batch_size}) of train and one val window")
+    label_rows = _load_labels(labels, encoder_hash, stats, model_cfg, dev)
+    n_labels = 0 if label_rows is None else len(label_rows["slots"])
     torch.manual_seed(cfg.seed)
     policy = ProposalPolicy(model_cfg).to(dev)
+    if init_from is not None and not resume:
+        _init_weights(policy, Path(init_from), encoder_hash, stats)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     history: list[dict[str, Any]] = []
@@ -119,7 +159,9 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         checkpoint = load_torch_checked(last_path, PROPOSAL_KIND)
         check_config_matches(last_path, saved_proposal_config(last_path, checkpoint).to_dict(), model_cfg.to_dict())
         check_resumable_checkpoint(last_path, checkpoint, encoder_hash, stats)
-        saved_train = {k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}
+        # A run saved before labels_repeat existed trained with none: the default.
+        saved_train = {"labels_repeat": ProposalTrainConfig.labels_repeat,
+                       **{k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
         policy.load_state_dict(checkpoint["state_dict"])
         optimizer.load_state_dict(checkpoint["training"]["optimizer"])
@@ -130,6 +172,9 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         raise ValueError(f"{out_dir} already holds a run (last.pt); pass --resume or choose another --out")
     header = {"proposal_config": model_cfg.to_dict(), "train_config": asdict(cfg), "encoder_hash": encoder_hash,
               "data_dir": str(data_dir), "train_windows": len(train_w), "val_windows": len(val_w)}
+    if labels or init_from is not None:  # only then, so earlier runs' logs read as they did
+        header.update(labels=[str(d) for d in labels], teacher_labels=n_labels,
+                      init_from=None if init_from is None else str(init_from))
     for epoch in range(start_epoch, cfg.epochs + 1):
         # The budget is the run's total: a resumed run counts the epochs of earlier calls.
         if max_minutes is not None and history and sum(row["seconds"] for row in history) >= 60 * max_minutes:
@@ -137,11 +182,15 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         t0 = time.monotonic()
         policy.train()
         torch.manual_seed(cfg.seed * 1_000 + epoch)
-        batches = epoch_batches(len(train_w), cfg.batch_size, cfg.seed, epoch)
+        batches = _epoch_schedule(len(train_w), n_labels, cfg, epoch)
         total = 0.0
-        for ids in tqdm(batches, desc=f"proposal epoch {epoch}/{cfg.epochs}", leave=False, disable=not progress,
-                        mininterval=1.0):
-            loss = _loss(policy, train_w.batch(ids).to(dev), _blocks_to_goal(policy, ids, True, dev))
+        for source, ids in tqdm(batches, desc=f"proposal epoch {epoch}/{cfg.epochs}", leave=False,
+                                disable=not progress, mininterval=1.0):
+            if source == "labels":
+                assert label_rows is not None
+                loss = _label_loss(policy, label_rows, ids)
+            else:
+                loss = _loss(policy, train_w.batch(ids).to(dev), _blocks_to_goal(policy, ids, True, dev))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -171,13 +220,42 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
             "seconds": time.monotonic() - started}
 
 
+def _load_labels(dirs: tuple[Path, ...], encoder_hash: str, stats: NormStats, model_cfg: ProposalConfig,
+                 device: torch.device) -> dict[str, torch.Tensor] | None:
+    """The teacher labels of ``dirs`` as tensors on ``device``, checked against the policy's shapes."""
+    if not dirs:
+        return None
+    from wag_plan.proposal.dagger import load_label_dirs
+
+    found = load_label_dirs(tuple(dirs), encoder_hash, stats)
+    expected = (model_cfg.n_slots, model_cfg.slot_dim)
+    if tuple(found.slots.shape[1:]) != expected or found.actions.shape[-1] != model_cfg.action_dim:
+        raise ValueError(f"--labels hold slots {found.slots.shape[1:]} and blocks of {found.actions.shape[-1]}, the "
+                         f"policy reads {expected} and proposes blocks of {model_cfg.action_dim}")
+    if found.actions.shape[1] > model_cfg.horizon:
+        raise ValueError(f"--labels hold {found.actions.shape[1]} blocks, the policy proposes {model_cfg.horizon}")
+    arrays = {f.name: torch.as_tensor(getattr(found, f.name)) for f in dataclasses.fields(found)}
+    return {name: value.to(device) for name, value in arrays.items()}
+
+
+def _init_weights(policy: ProposalPolicy, path: Path, encoder_hash: str, stats: NormStats) -> None:
+    """Load a trained policy's weights into ``policy``: same config, made on the same slots."""
+    checkpoint = load_torch_checked(path, PROPOSAL_KIND)
+    check_config_matches(path, saved_proposal_config(path, checkpoint).to_dict(), policy.config.to_dict())
+    check_trained_on(path, checkpoint, encoder_hash, stats,
+                     other_cache="--init-from weights fit another encoder's slots",
+                     other_stats="start --init-from on the dataset it was trained on", rtol=INIT_FROM_STATS_RTOL)
+    policy.load_state_dict(checkpoint["state_dict"])
+
+
 def _run(args: argparse.Namespace) -> int:
     apply_threads(args.threads)
-    cfg = ProposalTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    cfg = ProposalTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                              labels_repeat=args.labels_repeat)
     model_cfg = ProposalConfig(width=args.width, hidden_layers=args.hidden_layers,
                                horizon_conditioned=args.horizon_conditioned)
     result = train_proposal(args.data, args.out, cfg, model_cfg, args.slots_hash, args.device, args.resume,
-                            args.max_minutes, not args.no_progress)
+                            args.max_minutes, not args.no_progress, tuple(args.labels), args.init_from)
     print(f"summary: proposal policy best val {result['best_val_loss']:.4f} at epoch {result['best_epoch']} "
           f"(zero actions {result['val_loss_of_zero_actions']:.4f}), {result['seconds']:.0f} s; "
           f"checkpoint {args.out / 'best.pt'}")
@@ -200,6 +278,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon-conditioned", action="store_true",
                    help="train on goals 1..horizon blocks ahead, told which, so that the policy can be "
                         "replanned every block (`evaluate --planner policy --execute-blocks 1`)")
+    p.add_argument("--labels", type=Path, nargs="+", default=(), metavar="DIR",
+                   help="teacher-labelled states from `wag-plan label-proposal --out DIR` (DAgger), mixed into "
+                        "every epoch")
+    p.add_argument("--labels-repeat", type=int, default=d.labels_repeat,
+                   help="each --labels state appears this many times per epoch (default %(default)s)")
+    p.add_argument("--init-from", type=Path, default=None, metavar="PROPOSAL.pt",
+                   help="start from this trained policy's weights (same --width/--hidden-layers, same slots)")
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--max-minutes", type=float, default=None,

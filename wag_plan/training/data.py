@@ -82,6 +82,11 @@ def check_resumable_checkpoint(path: Path, checkpoint: dict[str, Any], encoder_h
                      other_stats="the dataset or its slot cache changed since the run started; train into another --out")
 
 
+# The same dataset, collected and encoded again on another CPU, gives slot statistics a few 1e-7
+# apart; weights trained on one fine-tune on the other.
+INIT_FROM_STATS_RTOL = 1e-5
+
+
 def check_trained_on(path: Path, checkpoint: dict[str, Any], encoder_hash: str, stats: NormStats, *,
                      other_cache: str, other_stats: str, rtol: float = 0.0) -> None:
     """Predictor weights fit the slots of one encoder and one normalisation: refuse others, saying

@@ -30,8 +30,9 @@ from wag_plan.model.config import GRAPH_FIELDS, PredictorConfig, config_from_dic
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
-from wag_plan.training.data import (MixedWindows, SplitWindows, check_resumable_checkpoint, check_trained_on,
-                                    open_slot_cache, read_dataset_meta, require_slot_cache, resolve_slots_hash)
+from wag_plan.training.data import (INIT_FROM_STATS_RTOL, MixedWindows, SplitWindows, check_resumable_checkpoint,
+                                    check_trained_on, open_slot_cache, read_dataset_meta, require_slot_cache,
+                                    resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
 from wag_plan.training.logs import write_logs
@@ -218,11 +219,6 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     if isinstance(sources["extra_data"], str):  # runs saved when --extra-data took one directory
         sources["extra_data"] = [sources["extra_data"]]
     check_config_matches(path, sources, options.sources())
-
-
-# The same dataset, collected and encoded again on another CPU, gives slot statistics a few 1e-7
-# apart; weights trained on one fine-tune on the other.
-INIT_FROM_STATS_RTOL = 1e-5
 
 
 def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: str, stats: NormStats) -> None:

@@ -1,0 +1,254 @@
+"""DAgger for the proposal policy: the states the policy itself reaches, labelled by a teacher.
+
+The policy is trained on the expert's hindsight goals, so replanned every block it
+drifts into states the expert never visited, where nothing tells it how to recover
+(its failures end with the agent placed and the block off, README). Here the policy
+runs the evaluation loop on train-split problems, and at every plan a teacher, the
+oracle with the same search from the policy (CEM in the true simulator, privileged),
+plans from the state the policy reached. Its first block becomes a training target
+for the policy's input at that state (``wag-plan train-proposal --labels DIR``), as in
+DAgger (Ross et al., 2011). What is executed is the policy's plan, or with probability
+``beta`` per plan the teacher's (DAgger's mixture).
+
+The simulator is read only to label training data, never by the policy: it plans from
+the same observation-only request as in evaluation (the teacher gets the snapshots, as
+the oracle does). Use train-split problems (``wag-plan export-episodes --split train``),
+so the labels hold no evaluation episode.
+
+Labels are written per seed (``OUT/labels_seed_S.npz``, atomically), so an interrupted
+run resumes with the seeds it has not finished.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wag_plan.atomic_io import save_npz_atomic, write_json_atomic
+from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
+from wag_plan.model.normalization import NormStats
+from wag_plan.training.data import INIT_FROM_STATS_RTOL
+
+LABELS_KIND = "proposal_labels"
+LABELS_CONFIG = "labels.json"
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """beta: probability per (episode, plan) that the teacher's plan is executed instead of the
+    policy's (0 = the policy's own state distribution, DAgger's later rounds); label_blocks:
+    leading blocks of each teacher plan kept as the target (1: the block a closed loop executes;
+    the teacher is scored at its best step, so its later blocks may wander past the goal)."""
+
+    beta: float = 0.0
+    label_blocks: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must lie in [0, 1], got {self.beta}")
+        if self.label_blocks < 1:
+            raise ValueError(f"label_blocks must be >= 1, got {self.label_blocks}")
+
+
+@dataclass(frozen=True)
+class TeacherLabels:
+    """n labelled states, in the policy's input units (the predictor's normalisation).
+
+    slots, goal_slots: (n, n_slots, slot_dim) normalised; proprio, goal_proprio: (n, 4) z-scored;
+    blocks_to_goal: (n,) int64, what the policy was told; actions: (n, label_blocks, 2 f) the
+    teacher's z-scored leading blocks.
+    """
+
+    slots: np.ndarray
+    proprio: np.ndarray
+    goal_slots: np.ndarray
+    goal_proprio: np.ndarray
+    blocks_to_goal: np.ndarray
+    actions: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.slots)
+        if self.slots.ndim != 3 or self.goal_slots.shape != self.slots.shape:
+            raise ValueError(f"slots and goal_slots must be (n, n_slots, dim) alike, got {self.slots.shape} and "
+                             f"{self.goal_slots.shape}")
+        for name in ("proprio", "goal_proprio", "blocks_to_goal", "actions"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"TeacherLabels.{name} has {len(getattr(self, name))} rows, slots {n}")
+        if self.actions.ndim != 3:
+            raise ValueError(f"actions must be (n, label_blocks, action_dim), got {self.actions.shape}")
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+    @staticmethod
+    def concat(parts: list["TeacherLabels"]) -> "TeacherLabels":
+        if not parts:
+            raise ValueError("no labels to join")
+        return TeacherLabels(*(np.concatenate([getattr(p, f.name) for p in parts])
+                               for f in dataclasses.fields(TeacherLabels)))
+
+    def save(self, path: Path) -> None:
+        save_npz_atomic(path, {f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+    @staticmethod
+    def load(path: Path) -> "TeacherLabels":
+        with np.load(path, allow_pickle=False) as z:
+            missing = [f.name for f in dataclasses.fields(TeacherLabels) if f.name not in z.files]
+            if missing:
+                raise ValueError(f"{path}: not a labels file of `wag-plan label-proposal` (missing {missing})")
+            return TeacherLabels(*(z[f.name] for f in dataclasses.fields(TeacherLabels)))
+
+
+class LabellingAgent:
+    """Executes the proposal policy (or, with probability ``beta``, the teacher) and keeps, for
+    every planned episode, the policy's input and the teacher's leading blocks.
+
+    teacher: an :class:`~wag_plan.evaluation.oracle.OracleAgent` whose ``start_from`` is the
+    policy-only latent agent (``evaluate --model oracle --planner cem-policy`` builds one).
+    """
+
+    name = "dagger"
+    privileged = True
+
+    def __init__(self, teacher: Any, config: DaggerConfig = DaggerConfig()) -> None:
+        learner = getattr(teacher, "start_from", None)
+        if learner is None or getattr(learner, "proposal", None) is None or learner.planner_factory is not None:
+            raise ValueError("the teacher must start its search from the proposal policy (an oracle built with "
+                             "--planner cem-policy or icem-policy)")
+        if config.label_blocks > learner.protocol.horizon:
+            raise ValueError(f"label_blocks {config.label_blocks} is more than the plan's {learner.protocol.horizon}")
+        self.teacher, self.learner, self.config = teacher, learner, config
+        self.observes_state = bool(teacher.observes_state)
+        self.seed = 0
+        self._rows: list[TeacherLabels] = []
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+        self.teacher.reset(seed)
+
+    def pop_labels(self) -> TeacherLabels:
+        labels, self._rows = TeacherLabels.concat(self._rows), []
+        return labels
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        if not isinstance(request, PrivilegedPlanRequest):
+            raise TypeError("the labelling agent needs a PrivilegedPlanRequest (its teacher reads the simulator)")
+        learner, proto = self.learner, self.learner.protocol
+        observed = request.observations_only()
+        steps_done = proto.budget_steps - np.asarray(request.steps_left, dtype=np.int64)
+        with torch.inference_mode():
+            history, _, goal = learner.encode_request(observed)
+            current = history.take_time(-1)
+            mine = learner.proposal(current, goal, steps_done).float()  # (n, H, 2 f) z-scored
+        n, steps = request.n, proto.horizon * proto.frameskip
+        learner_rel = learner.model.denormalize_actions(mine).reshape(n, steps, 2)
+        teacher_rel = np.asarray(self.teacher.plan(request, plan_index), dtype=np.float64)
+        teacher_tokens = learner.model.normalize_actions(teacher_rel.reshape(n, proto.horizon, proto.frameskip, 2))
+        self._rows.append(TeacherLabels(
+            slots=current.slots.cpu().numpy().astype(np.float32), proprio=current.proprio.cpu().numpy().astype(np.float32),
+            goal_slots=goal.slots.cpu().numpy().astype(np.float32), goal_proprio=goal.proprio.cpu().numpy().astype(np.float32),
+            blocks_to_goal=learner.proposal.blocks_to_goal(steps_done),
+            actions=teacher_tokens[:, :self.config.label_blocks].cpu().numpy().astype(np.float32)))
+        chosen = learner_rel.copy()
+        for row, pid in enumerate(request.problem_ids):
+            # Named by (seed, plan, episode): the same choice whichever episodes share the batch.
+            if np.random.default_rng([self.seed, plan_index, int(pid), 7]).random() < self.config.beta:
+                chosen[row] = teacher_rel[row]
+        return chosen
+
+    def close(self) -> None:
+        self.teacher.close()
+
+
+def labels_path(out: Path, seed: int) -> Path:
+    return Path(out) / f"labels_seed_{seed}.npz"
+
+
+def label_proposal(opts: Any, config: DaggerConfig, out: Path, log: Any = print) -> dict[str, Any]:
+    """Run the policy on ``opts.seeds`` of ``opts.episodes_file`` (an ``EvaluateOptions`` with
+    ``model="oracle"`` and a proposal planner: the teacher) and write the labels to ``out``.
+    Returns the summary that ``OUT/labels.json`` holds."""
+    from tqdm import tqdm
+
+    from wag_plan.evaluation.episodes import build_episodes, load_bundle
+    from wag_plan.evaluation.loop import run_seed
+    from wag_plan.evaluation.runner import _bundle_path, build_agent
+
+    if opts.model != "oracle":
+        raise ValueError(f"the teacher is the oracle (--model oracle), got --model {opts.model}")
+    t0 = time.perf_counter()
+    bundle_path = _bundle_path(opts)
+    bundle = load_bundle(bundle_path)
+    if bundle.meta.get("split") == "val":
+        raise ValueError(f"{bundle_path} holds val-split problems, which evaluation draws from; label train-split "
+                         "ones (`wag-plan export-episodes --split train --window-seeds ...`)")
+    teacher, header, _ = build_agent(opts, bundle)
+    agent = LabellingAgent(teacher, config)
+    learner = agent.learner
+    setting = {"kind": LABELS_KIND, "teacher": header, "dagger": dataclasses.asdict(config),
+               "protocol": dataclasses.asdict(opts.protocol), "episodes_file": str(bundle_path),
+               "encoder_hash": learner.model.encoder.encoder_hash(), "norm_stats": learner.model.stats.to_dict()}
+    config_path = Path(out) / LABELS_CONFIG
+    if config_path.is_file():
+        saved = json.loads(config_path.read_text())
+        if saved.get("setting") != json.loads(json.dumps(setting)):
+            raise ValueError(f"{out} holds labels made with other settings; choose another --out")
+        seeds_done: dict[str, Any] = dict(saved.get("seeds", {}))
+    else:
+        seeds_done = {}
+    try:
+        for seed in opts.seeds:
+            if labels_path(out, seed).is_file() and str(seed) in seeds_done:
+                log(f"seed {seed}: resumed ({seeds_done[str(seed)]['labels']} labels)")
+                continue
+            episodes = build_episodes(bundle, seed, opts.protocol.episodes_per_seed, opts.protocol.goal_offset)
+            with tqdm(total=opts.protocol.budget_steps, desc=f"label seed {seed}", unit="step",
+                      disable=not opts.progress) as bar:
+                def on_step(done: int, successes: int) -> None:
+                    bar.n = done
+                    bar.set_postfix(success=f"{successes}/{len(episodes)}", refresh=False)
+                    bar.refresh()
+
+                outcome = run_seed(episodes, agent, opts.protocol, bundle.render_size, bundle.with_target, seed,
+                                   on_step)
+            labels = agent.pop_labels()
+            labels.save(labels_path(out, seed))
+            successes = sum(tr.success_step is not None for tr in outcome.traces)
+            seeds_done[str(seed)] = {"episodes": len(episodes), "successes": successes, "labels": len(labels),
+                                     "seconds": round(outcome.wall_seconds, 1)}
+            write_json_atomic(config_path, {"setting": setting, "seeds": seeds_done})
+            log(f"seed {seed}: {successes}/{len(episodes)} episodes reached their goal, {len(labels)} labels")
+    finally:
+        agent.close()
+    total = sum(s["labels"] for s in seeds_done.values())
+    rate = sum(s["successes"] for s in seeds_done.values()) / max(sum(s["episodes"] for s in seeds_done.values()), 1)
+    return {"labels": total, "success_rate": rate, "seeds": seeds_done, "seconds": time.perf_counter() - t0}
+
+
+def load_label_dirs(dirs: tuple[Path, ...], encoder_hash: str, stats: NormStats) -> TeacherLabels:
+    """Every seed's labels in ``dirs``, checked to be made on ``encoder_hash``'s slots with ``stats``."""
+    parts = []
+    for directory in dirs:
+        config_path = Path(directory) / LABELS_CONFIG
+        if not config_path.is_file():
+            raise FileNotFoundError(f"{config_path} is missing: --labels takes the --out of `wag-plan label-proposal`")
+        saved = json.loads(config_path.read_text())
+        setting = saved.get("setting", {})
+        if setting.get("encoder_hash") != encoder_hash:
+            raise ValueError(f"{directory}: labels made on the slots of encoder {setting.get('encoder_hash')}, the "
+                             f"dataset's slot cache is encoder {encoder_hash}")
+        if not NormStats.from_dict(setting["norm_stats"]).matches(stats, rtol=INIT_FROM_STATS_RTOL):
+            raise ValueError(f"{directory}: labels normalised with other statistics than this dataset's (made with a "
+                             "checkpoint trained on another dataset)")
+        for seed in saved.get("seeds", {}):
+            parts.append(TeacherLabels.load(labels_path(Path(directory), int(seed))))
+    if not parts:
+        raise ValueError(f"no labelled seed in {[str(d) for d in dirs]}")
+    return TeacherLabels.concat(parts)
