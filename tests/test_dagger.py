@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from test_proposal import write_proposal_checkpoint
 from test_train_data import FAKE_HASH, make_fake_dataset
 from wag_plan.cli import main
 from wag_plan.model.normalization import NormStats
-from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal, proposal_checkpoint
+from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal
 from wag_plan.proposal.dagger import LABELS_CONFIG, LABELS_KIND, TeacherLabels, labels_path, load_label_dirs
 from wag_plan.proposal.training import ProposalTrainConfig, train_proposal
 
@@ -25,20 +26,10 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The evaluation's tiny checkpoint with an untrained proposal, and a bundle of its train split."""
-    from wag_plan.atomic_io import save_torch_atomic
+    """The tiny checkpoint with an untrained proposal, and a bundle of its dataset's train split."""
     from wag_plan.evaluation.episodes import export_bundle
-    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-    from wag_plan.evaluation.testing import write_tiny_checkpoint
-    from wag_plan.model import load_predictor
 
-    data = write_scripted_dataset(tmp_path_factory.mktemp("data"),
-                                  ScriptedPushConfig(n_train_episodes=2, n_val_episodes=2, episode_length=50))
-    root = write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt"), data, models=("wag",))
-    wag = load_predictor(root / "wag.pt")
-    torch.manual_seed(0)
-    save_torch_atomic(root / "proposal.pt", proposal_checkpoint(ProposalPolicy(TINY), wag.stats, wag.encoder_hash,
-                                                                epoch=0, val_loss=1.0))
+    root, data = write_proposal_checkpoint(tmp_path_factory, train_episodes=2)
     export_bundle(data, root / "train_episodes.npz", split="train")
     return root
 

@@ -132,22 +132,29 @@ def test_cli_prints_a_summary(data_dir: Path, tmp_path: Path, capsys: pytest.Cap
 
 # --- the planners that read it -------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The evaluation's tiny checkpoint (state encoder, untrained WaG) plus an untrained proposal."""
+def write_proposal_checkpoint(tmp_path_factory: pytest.TempPathFactory, config: ProposalConfig = TINY,
+                              train_episodes: int = 1) -> tuple[Path, Path]:
+    """The evaluation's tiny checkpoint (state encoder, untrained WaG) plus an untrained proposal,
+    and the scripted dataset it was made from: (checkpoint, dataset)."""
     from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
     from wag_plan.evaluation.testing import write_tiny_checkpoint
     from wag_plan.atomic_io import save_torch_atomic
     from wag_plan.model import load_predictor
 
     data = write_scripted_dataset(tmp_path_factory.mktemp("data"),
-                                  ScriptedPushConfig(n_train_episodes=1, n_val_episodes=2, episode_length=50))
+                                  ScriptedPushConfig(n_train_episodes=train_episodes, n_val_episodes=2,
+                                                     episode_length=50))
     root = write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt"), data, models=("wag",))
     wag = load_predictor(root / "wag.pt")
     torch.manual_seed(0)
-    save_torch_atomic(root / "proposal.pt", proposal_checkpoint(ProposalPolicy(TINY), wag.stats, wag.encoder_hash,
+    save_torch_atomic(root / "proposal.pt", proposal_checkpoint(ProposalPolicy(config), wag.stats, wag.encoder_hash,
                                                                 epoch=0, val_loss=1.0))
-    return root
+    return root, data
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_proposal_checkpoint(tmp_path_factory)[0]
 
 
 FAST = ["--seeds", "0", "--episodes", "3", "--device", "cpu", "--threads", "1", "--no-progress"]
