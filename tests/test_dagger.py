@@ -156,6 +156,11 @@ def test_labels_pull_the_policy_towards_the_teacher_and_init_from_starts_from_we
     assert fit_taught < 0.5 * fit_plain
     again = train_proposal(data_dir, tmp_path / "taught2", cfg, TINY, progress=False, labels=(tmp_path / "labels",))
     assert [r["val_loss"] for r in again["history"]] == [r["val_loss"] for r in taught["history"]]
+    # A resume must train on the same labels.
+    with pytest.raises(ValueError, match="different config"):
+        train_proposal(data_dir, tmp_path / "taught", ProposalTrainConfig(epochs=3, batch_size=32, lr=3e-3,
+                                                                          labels_repeat=8), TINY, resume=True,
+                       progress=False)
     # --init-from: a run with a vanishing learning rate stays where the given weights were.
     still = ProposalTrainConfig(epochs=1, batch_size=32, lr=1e-12)
     started = train_proposal(data_dir, tmp_path / "init", still, TINY, progress=False,

@@ -35,6 +35,10 @@ from wag_plan.device import apply_threads, resolve_device
 from wag_plan.training.distributed import epoch_batches, validation_batches
 
 
+# The sources of a run saved before --labels and --init-from existed.
+NO_SOURCES: dict[str, Any] = {"labels": [], "init_from": None}
+
+
 @dataclass(frozen=True)
 class ProposalTrainConfig:
     epochs: int = 10
@@ -145,6 +149,8 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     if len(train_w) < cfg.batch_size or len(val_w) == 0:
         raise ValueError(f"{data_dir}: {len(train_w)} train / {len(val_w)} val windows of {n_frames} frames; need "
                          f">= one batch ({cfg.batch_size}) of train and one val window")
+    # What the run trains on besides the expert, checked again on --resume.
+    sources = {"labels": [str(d) for d in labels], "init_from": None if init_from is None else str(init_from)}
     label_rows = _load_labels(labels, encoder_hash, stats, model_cfg, dev)
     n_labels = 0 if label_rows is None else len(label_rows["slots"])
     torch.manual_seed(cfg.seed)
@@ -163,6 +169,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         saved_train = {"labels_repeat": ProposalTrainConfig.labels_repeat,
                        **{k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
+        check_config_matches(last_path, checkpoint["training"].get("sources", NO_SOURCES), sources)
         policy.load_state_dict(checkpoint["state_dict"])
         optimizer.load_state_dict(checkpoint["training"]["optimizer"])
         history = list(checkpoint["training"]["history"])
@@ -173,8 +180,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     header = {"proposal_config": model_cfg.to_dict(), "train_config": asdict(cfg), "encoder_hash": encoder_hash,
               "data_dir": str(data_dir), "train_windows": len(train_w), "val_windows": len(val_w)}
     if labels or init_from is not None:  # only then, so earlier runs' logs read as they did
-        header.update(labels=[str(d) for d in labels], teacher_labels=n_labels,
-                      init_from=None if init_from is None else str(init_from))
+        header.update(sources, teacher_labels=n_labels)
     for epoch in range(start_epoch, cfg.epochs + 1):
         # The budget is the run's total: a resumed run counts the epochs of earlier calls.
         if max_minutes is not None and history and sum(row["seconds"] for row in history) >= 60 * max_minutes:
@@ -206,7 +212,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         if improved:
             save_torch_atomic(best_path, proposal_checkpoint(policy, stats, encoder_hash, epoch, val))
         training = {"optimizer": optimizer.state_dict(), "train_config": asdict(cfg), "history": history,
-                    "best_val_loss": best_val, "best_epoch": best_epoch}
+                    "best_val_loss": best_val, "best_epoch": best_epoch, "sources": sources}
         # The log first: a crash between the two then reruns this epoch on resume, and the rerun
         # rewrites the log; the other order could leave a finished run whose log misses its last epoch.
         write_json_atomic(out_dir / "log.json", {**header, "best_epoch": best_epoch, "best_val_loss": best_val,
