@@ -106,12 +106,31 @@ class TeacherLabels:
             return TeacherLabels(*(z[f.name] for f in dataclasses.fields(TeacherLabels)))
 
 
+class _PolicyPlanOfThisCall:
+    """The teacher's start while the labeller plans: the policy's plan the labeller has just
+    computed from the same request, so the teacher does not encode the frames and query the
+    policy a second time."""
+
+    def __init__(self, learner: Any) -> None:
+        self.learner, self.observes_state = learner, learner.observes_state
+        self.plan_rel: np.ndarray | None = None
+
+    def reset(self, seed: int) -> None:
+        self.learner.reset(seed)
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        if self.plan_rel is None or len(self.plan_rel) != request.n:
+            raise RuntimeError("the teacher planned outside LabellingAgent.plan")
+        return self.plan_rel
+
+
 class LabellingAgent:
     """Executes the proposal policy (or, with probability ``beta``, the teacher) and keeps, for
     every planned episode, the policy's input and the teacher's leading blocks.
 
     teacher: an :class:`~wag_plan.evaluation.oracle.OracleAgent` whose ``start_from`` is the
-    policy-only latent agent (``evaluate --model oracle --planner cem-policy`` builds one).
+    policy-only latent agent (``evaluate --model oracle --planner cem-policy`` builds one); the
+    labeller takes that start over (it hands the teacher the policy's plan it computed itself).
     """
 
     name = "dagger"
@@ -125,6 +144,7 @@ class LabellingAgent:
         if config.label_blocks > learner.protocol.horizon:
             raise ValueError(f"label_blocks {config.label_blocks} is more than the plan's {learner.protocol.horizon}")
         self.teacher, self.learner, self.config = teacher, learner, config
+        self._start = teacher.start_from = _PolicyPlanOfThisCall(learner)
         self.observes_state = bool(teacher.observes_state)
         self.seed = 0
         self._rows: list[TeacherLabels] = []
@@ -149,7 +169,11 @@ class LabellingAgent:
             mine = learner.proposal(current, goal, steps_done).float()  # (n, H, 2 f) z-scored
         n, steps = request.n, proto.horizon * proto.frameskip
         learner_rel = learner.model.denormalize_actions(mine).reshape(n, steps, 2)
-        teacher_rel = np.asarray(self.teacher.plan(request, plan_index), dtype=np.float64)
+        self._start.plan_rel = learner_rel
+        try:
+            teacher_rel = np.asarray(self.teacher.plan(request, plan_index), dtype=np.float64)
+        finally:
+            self._start.plan_rel = None
         teacher_tokens = learner.model.normalize_actions(teacher_rel.reshape(n, proto.horizon, proto.frameskip, 2))
         self._rows.append(TeacherLabels(
             slots=current.slots.cpu().numpy().astype(np.float32), proprio=current.proprio.cpu().numpy().astype(np.float32),
