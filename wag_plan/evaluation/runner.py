@@ -95,7 +95,8 @@ class EvaluateOptions:
         return Path("results") / f"evaluate-{name}"
 
 
-def _bundle_path(opts: EvaluateOptions) -> Path:
+def episodes_path(opts: EvaluateOptions) -> Path:
+    """The episode bundle a run reads: ``--episodes-file``, or the checkpoint's own."""
     return Path(opts.episodes_file) if opts.episodes_file is not None else Path(opts.checkpoint) / BUNDLE_FILE
 
 
@@ -239,7 +240,7 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
         raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --ensemble "
                          "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
     protocol = opts.protocol
-    bundle_path = _bundle_path(opts)
+    bundle_path = episodes_path(opts)
     bundle = load_bundle(bundle_path)
     n_rows = len(valid_start_rows(bundle.episode_ends, protocol.goal_offset))
     if protocol.episodes_per_seed > n_rows:

@@ -203,12 +203,12 @@ def label_proposal(opts: Any, config: DaggerConfig, out: Path, log: Any = print)
 
     from wag_plan.evaluation.episodes import build_episodes, load_bundle
     from wag_plan.evaluation.loop import run_seed
-    from wag_plan.evaluation.runner import _bundle_path, build_agent
+    from wag_plan.evaluation.runner import build_agent, episodes_path
 
     if opts.model != "oracle":
         raise ValueError(f"the teacher is the oracle (--model oracle), got --model {opts.model}")
     t0 = time.perf_counter()
-    bundle_path = _bundle_path(opts)
+    bundle_path = episodes_path(opts)
     bundle = load_bundle(bundle_path)
     if bundle.meta.get("split") == "val":
         raise ValueError(f"{bundle_path} holds val-split problems, which evaluation draws from; label train-split "
