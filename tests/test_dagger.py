@@ -184,3 +184,32 @@ def test_labels_of_another_encoder_or_dataset_are_refused(data_dir: Path, tmp_pa
     with pytest.raises(FileNotFoundError, match="label-proposal"):
         load_label_dirs((tmp_path / "nothing",), FAKE_HASH, stats)
     shutil.rmtree(tmp_path / "shifted")
+
+
+def test_label_fit_scores_policies_and_a_second_teacher_on_the_same_states(checkpoint: Path, tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture) -> None:
+    from wag_plan.proposal.dagger import first_block_errors, policy_first_blocks
+
+    assert _label(checkpoint, tmp_path / "a") == 0
+    # Another teacher budget, the same executed policy: the same states, other labels.
+    assert main(["label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
+                 str(checkpoint / "train_episodes.npz"), "--out", str(tmp_path / "b"), "--samples", "4", "--elites",
+                 "2", "--iterations", "1", *COMMON]) == 0
+    capsys.readouterr()
+    a, b = (TeacherLabels.load(labels_path(tmp_path / d, 0)) for d in "ab")
+    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "b"), "--policy",
+                 str(checkpoint / "proposal.pt")]) == 0
+    out = capsys.readouterr().out
+    teachers = first_block_errors(b.actions[:, 0], a)
+    assert teachers.mean() > 0 and f"first-block MSE {teachers.mean():.4f}" in out
+    policy = first_block_errors(policy_first_blocks(load_proposal(checkpoint / "proposal.pt").policy, a), a)
+    assert f"proposal.pt: first-block MSE {policy.mean():.4f}" in out
+    assert main(["label-fit", "--labels", str(tmp_path / "a")]) == 2
+    assert "nothing to compare" in capsys.readouterr().err
+    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--seeds", "5", "--policy",
+                 str(checkpoint / "proposal.pt")]) == 2
+    assert "not [5]" in capsys.readouterr().err
+    # With the teacher executing, later states are other states: refused, not compared row by row.
+    assert _label(checkpoint, tmp_path / "c", "--beta", "1") == 0
+    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "c")]) == 2
+    assert "did not label the same states" in capsys.readouterr().err

@@ -271,8 +271,32 @@ def load_label_dirs(dirs: tuple[Path, ...], encoder_hash: str, stats: NormStats)
         if not NormStats.from_dict(setting["norm_stats"]).matches(stats, rtol=INIT_FROM_STATS_RTOL):
             raise ValueError(f"{directory}: labels normalised with other statistics than this dataset's (made with a "
                              "checkpoint trained on another dataset)")
-        for seed in saved.get("seeds", {}):
-            parts.append(TeacherLabels.load(labels_path(Path(directory), int(seed))))
-    if not parts:
-        raise ValueError(f"no labelled seed in {[str(d) for d in dirs]}")
+        parts.append(load_label_seeds(Path(directory)))
     return TeacherLabels.concat(parts)
+
+
+def first_block_errors(predicted: np.ndarray, labels: TeacherLabels) -> np.ndarray:
+    """(n, 2 f) blocks against the labels' first blocks -> (n,) mean squared error per state."""
+    return np.square(np.asarray(predicted, dtype=np.float64) - labels.actions[:, 0]).mean(axis=-1)
+
+
+def policy_first_blocks(policy: Any, labels: TeacherLabels) -> np.ndarray:
+    """The policy's first block (n, 2 f) at every labelled state, told what the policy was told."""
+    told = torch.as_tensor(labels.blocks_to_goal) if policy.config.horizon_conditioned else None
+    with torch.no_grad():
+        out = policy(torch.as_tensor(labels.slots), torch.as_tensor(labels.proprio), torch.as_tensor(labels.goal_slots),
+                     torch.as_tensor(labels.goal_proprio), told)
+    return out[:, 0].numpy()
+
+
+def load_label_seeds(directory: Path, seeds: tuple[int, ...] | None = None) -> TeacherLabels:
+    """The labels of ``seeds`` (default: every seed the directory finished), in that order."""
+    config_path = Path(directory) / LABELS_CONFIG
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path} is missing: give the --out of `wag-plan label-proposal`")
+    done = [int(s) for s in json.loads(config_path.read_text()).get("seeds", {})]
+    wanted = done if seeds is None else list(seeds)
+    missing = [s for s in wanted if s not in done]
+    if missing or not wanted:
+        raise ValueError(f"{directory} holds the labels of seeds {done}, not {missing or 'any'}")
+    return TeacherLabels.concat([TeacherLabels.load(labels_path(Path(directory), s)) for s in wanted])

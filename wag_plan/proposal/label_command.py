@@ -1,4 +1,5 @@
-"""``wag-plan label-proposal``: DAgger labels for the proposal policy (see ``proposal.dagger``)."""
+"""``wag-plan label-proposal``: DAgger labels for the proposal policy (see ``proposal.dagger``);
+``wag-plan label-fit``: how far policies, or a second teacher, are from those labels."""
 
 from __future__ import annotations
 
@@ -47,6 +48,46 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)
+
+    f = subparsers.add_parser(
+        "label-fit", help="how far policies (or another labelling run) are from a run's teacher labels",
+        description="The mean squared error (z-scored) of the first block at every labelled state: each "
+                    "--policy's against the labels of --labels, and with --same-states DIR the labels of DIR "
+                    "against them, DIR having labelled the same states (the same policy and problems, another "
+                    "teacher): how much two teachers disagree.")
+    f.add_argument("--labels", type=Path, required=True, help="a `wag-plan label-proposal --out` directory")
+    f.add_argument("--seeds", type=int, nargs="+", default=None, help="its seeds to read (default: all)")
+    f.add_argument("--policy", type=Path, nargs="*", default=(), metavar="PROPOSAL_PT",
+                   help="proposal checkpoints to score (e.g. checkpoints/pusht/proposal.pt)")
+    f.add_argument("--same-states", type=Path, default=None, metavar="DIR",
+                   help="another labelling run of the same seeds and states to compare teachers with")
+    f.set_defaults(func=_run_fit)
+
+
+def _run_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from wag_plan.proposal import load_proposal
+    from wag_plan.proposal.dagger import first_block_errors, load_label_seeds, policy_first_blocks
+
+    seeds = None if args.seeds is None else tuple(args.seeds)
+    labels = load_label_seeds(args.labels, seeds)
+    rows = []
+    for path in args.policy:
+        errors = first_block_errors(policy_first_blocks(load_proposal(path).policy, labels), labels)
+        rows.append((str(path), errors))
+    if args.same_states is not None:
+        other = load_label_seeds(args.same_states, seeds)
+        if not (np.array_equal(other.slots, labels.slots) and np.array_equal(other.blocks_to_goal, labels.blocks_to_goal)):
+            raise ValueError(f"{args.same_states} did not label the same states as {args.labels} (another policy, "
+                             "other problems or other seeds)")
+        rows.append((f"teacher of {args.same_states}", first_block_errors(other.actions[:, 0], labels)))
+    if not rows:
+        raise ValueError("nothing to compare: give --policy PT ... and/or --same-states DIR")
+    for name, errors in rows:
+        print(f"{name}: first-block MSE {errors.mean():.4f} (median {np.median(errors):.4f})")
+    print(f"summary: {len(rows)} compared against {len(labels)} labels of {args.labels}")
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
