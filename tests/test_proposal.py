@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from test_train_data import make_fake_dataset
+from test_train_data import FAKE_HASH, make_fake_dataset
 from wag_plan.cli import main
 from wag_plan.model.normalization import NormStats
 from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal, proposal_checkpoint
-from wag_plan.proposal.training import ProposalTrainConfig, train_proposal
+from wag_plan.proposal.training import ProposalTrainConfig, _loss, train_proposal
+from wag_plan.training.data import SplitWindows, open_slot_cache
 
 TINY = ProposalConfig(width=32, hidden_layers=1)
 
@@ -120,6 +121,38 @@ def test_training_learns_resumes_exactly_and_refuses_a_second_run(data_dir: Path
         load_proposal(tmp_path / "straight" / "best.pt", requested=ProposalConfig(width=64, hidden_layers=1))
     log = json.loads((tmp_path / "straight" / "log.json").read_text())
     assert log["val_loss_of_zero_actions"] > 0 and len(log["epochs"]) == 3
+
+
+def _window_loss(policy_path: Path, data: Path) -> float:
+    """The loaded policy's loss on every train window of ``data``, read with its own statistics."""
+    loaded = load_proposal(policy_path)
+    windows = SplitWindows(data, "train", open_slot_cache(data, FAKE_HASH, 4, 128)["train"], 6, 5, loaded.stats)
+    with torch.no_grad():
+        return float(_loss(loaded.policy, windows.batch(np.arange(len(windows)))))
+
+
+def test_extra_data_windows_join_every_epoch_with_their_own_hindsight_goals(data_dir: Path, tmp_path: Path) -> None:
+    extra = make_fake_dataset(tmp_path / "recorded", train_episodes=2, seed=1)
+    cfg = ProposalTrainConfig(epochs=2, batch_size=32, lr=3e-3)
+    plain = train_proposal(data_dir, tmp_path / "plain", cfg, TINY, progress=False)
+    mixed = train_proposal(data_dir, tmp_path / "mixed", cfg, TINY, progress=False, extra_data=(extra,),
+                           extra_repeat=30)
+    n_extra = len(SplitWindows(extra, "train", open_slot_cache(extra, FAKE_HASH, 4, 128)["train"], 6, 5,
+                               load_proposal(tmp_path / "plain" / "last.pt").stats))
+    assert n_extra > 0 and mixed["extra_windows_per_epoch"] == 30 * n_extra and "extra_data" not in plain
+    assert mixed["extra_data"] == [str(extra)] and mixed["extra_repeat"] == 30
+    # The recorded windows are trained on: the mixed policy fits them better than the plain one.
+    assert (_window_loss(tmp_path / "mixed" / "last.pt", extra)
+            < 0.92 * _window_loss(tmp_path / "plain" / "last.pt", extra))
+    again = train_proposal(data_dir, tmp_path / "mixed2", cfg, TINY, progress=False, extra_data=(extra,),
+                           extra_repeat=30)
+    assert [r["val_loss"] for r in again["history"]] == [r["val_loss"] for r in mixed["history"]]
+    # A resume must see the same recorded windows, and a run of a plain dataset is no recorded set.
+    with pytest.raises(ValueError, match="extra_repeat"):
+        train_proposal(data_dir, tmp_path / "mixed", dataclasses.replace(cfg, epochs=3), TINY, resume=True,
+                       progress=False, extra_data=(extra,), extra_repeat=2)
+    with pytest.raises(FileNotFoundError, match="meta.json not found"):
+        train_proposal(data_dir, tmp_path / "bad", cfg, TINY, progress=False, extra_data=(tmp_path / "plain",))
 
 
 def test_cli_prints_a_summary(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

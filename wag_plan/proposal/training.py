@@ -9,6 +9,12 @@ MSE. The best-validation checkpoint is kept (``OUT/best.pt``, what
 ``--labels DIR`` adds the teacher-labelled states of ``wag-plan label-proposal``
 (DAgger, ``proposal.dagger``) to every epoch, ``--labels-repeat`` times each, as
 batches of their own; ``--init-from`` starts from a trained policy's weights.
+``--extra-data DIR`` adds the windows of recorded episodes (``wag-plan evaluate
+--record``, encoded) with their own hindsight goals, ``--extra-repeat`` times each:
+whatever a recorded episode did is a correct demonstration of reaching the state
+it reached, so the policy's own (or a noisy copy's) episodes teach it the states
+it drifts into with no teacher at all (goal-conditioned supervised learning).
+Validation stays on the expert val split.
 """
 
 from __future__ import annotations
@@ -29,14 +35,15 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import WindowBatch
 from wag_plan.proposal.policy import (PROPOSAL_KIND, ProposalConfig, ProposalPolicy, proposal_checkpoint,
                                      saved_proposal_config)
-from wag_plan.training.data import (INIT_FROM_STATS_RTOL, SplitWindows, check_resumable_checkpoint, check_trained_on,
-                                    open_slot_cache, read_dataset_meta, resolve_slots_hash)
+from wag_plan.training.data import (INIT_FROM_STATS_RTOL, MixedWindows, SplitWindows, check_resumable_checkpoint,
+                                    check_trained_on, extra_windows, open_slot_cache, read_dataset_meta,
+                                    resolve_slots_hash)
 from wag_plan.device import apply_threads, resolve_device
 from wag_plan.training.distributed import epoch_batches, validation_batches
 
 
-# The sources of a run saved before --labels and --init-from existed.
-NO_SOURCES: dict[str, Any] = {"labels": [], "init_from": None}
+# The sources of a run saved before --labels, --init-from or --extra-data existed.
+NO_SOURCES: dict[str, Any] = {"labels": [], "init_from": None, "extra_data": [], "extra_repeat": None}
 
 
 @dataclass(frozen=True)
@@ -129,11 +136,14 @@ def _validate(policy: ProposalPolicy, windows: SplitWindows, batch_size: int,
 def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = ProposalTrainConfig(),
                    model_cfg: ProposalConfig = ProposalConfig(), slots_hash: str = "auto", device: str = "cpu",
                    resume: bool = False, max_minutes: float | None = None, progress: bool = True,
-                   labels: tuple[Path, ...] = (), init_from: Path | None = None) -> dict[str, Any]:
+                   labels: tuple[Path, ...] = (), init_from: Path | None = None,
+                   extra_data: tuple[Path, ...] = (), extra_repeat: int = 1) -> dict[str, Any]:
     """Train; returns the log header with ``best_val_loss``, ``best_epoch``, ``history``.
 
     labels: ``wag-plan label-proposal`` output directories mixed into every epoch; init_from: a
-    proposal checkpoint (same config, same slot statistics) whose weights the run starts from."""
+    proposal checkpoint (same config, same slot statistics) whose weights the run starts from;
+    extra_data: recorded datasets encoded with the same encoder, whose windows (and hindsight
+    goals) join the expert's, ``extra_repeat`` times each."""
     from tqdm import tqdm
 
     started = time.monotonic()
@@ -149,8 +159,14 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
     if len(train_w) < cfg.batch_size or len(val_w) == 0:
         raise ValueError(f"{data_dir}: {len(train_w)} train / {len(val_w)} val windows of {n_frames} frames; need "
                          f">= one batch ({cfg.batch_size}) of train and one val window")
+    epoch_windows: SplitWindows | MixedWindows = train_w
+    if extra_data:
+        extra_train, _ = extra_windows(extra_data, extra_repeat, encoder_hash, n_frames, model_cfg.frameskip, stats,
+                                       model_cfg.n_slots, model_cfg.slot_dim)
+        epoch_windows = MixedWindows([(train_w, 1), *extra_train])
     # What the run trains on besides the expert, checked again on --resume.
-    sources = {"labels": [str(d) for d in labels], "init_from": None if init_from is None else str(init_from)}
+    sources = {"labels": [str(d) for d in labels], "init_from": None if init_from is None else str(init_from),
+               "extra_data": [str(d) for d in extra_data], "extra_repeat": extra_repeat if extra_data else None}
     label_rows = _load_labels(labels, encoder_hash, stats, model_cfg, dev)
     n_labels = 0 if label_rows is None else len(label_rows["slots"])
     torch.manual_seed(cfg.seed)
@@ -169,7 +185,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         saved_train = {"labels_repeat": ProposalTrainConfig.labels_repeat,
                        **{k: v for k, v in checkpoint["training"]["train_config"].items() if k != "epochs"}}
         check_config_matches(last_path, saved_train, {k: v for k, v in asdict(cfg).items() if k != "epochs"})
-        check_config_matches(last_path, checkpoint["training"].get("sources", NO_SOURCES), sources)
+        check_config_matches(last_path, {**NO_SOURCES, **checkpoint["training"].get("sources", {})}, sources)
         policy.load_state_dict(checkpoint["state_dict"])
         optimizer.load_state_dict(checkpoint["training"]["optimizer"])
         history = list(checkpoint["training"]["history"])
@@ -179,8 +195,10 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         raise ValueError(f"{out_dir} already holds a run (last.pt); pass --resume or choose another --out")
     header = {"proposal_config": model_cfg.to_dict(), "train_config": asdict(cfg), "encoder_hash": encoder_hash,
               "data_dir": str(data_dir), "train_windows": len(train_w), "val_windows": len(val_w)}
-    if labels or init_from is not None:  # only then, so earlier runs' logs read as they did
+    if labels or init_from is not None or extra_data:  # only then, so earlier runs' logs read as they did
         header.update(sources, teacher_labels=n_labels)
+    if extra_data:
+        header["extra_windows_per_epoch"] = len(epoch_windows) - len(train_w)
     for epoch in range(start_epoch, cfg.epochs + 1):
         # The budget is the run's total: a resumed run counts the epochs of earlier calls.
         if max_minutes is not None and history and sum(row["seconds"] for row in history) >= 60 * max_minutes:
@@ -188,7 +206,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
         t0 = time.monotonic()
         policy.train()
         torch.manual_seed(cfg.seed * 1_000 + epoch)
-        batches = _epoch_schedule(len(train_w), n_labels, cfg, epoch)
+        batches = _epoch_schedule(len(epoch_windows), n_labels, cfg, epoch)
         total = 0.0
         for source, ids in tqdm(batches, desc=f"proposal epoch {epoch}/{cfg.epochs}", leave=False,
                                 disable=not progress, mininterval=1.0):
@@ -196,7 +214,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
                 assert label_rows is not None
                 loss = _label_loss(policy, label_rows, ids)
             else:
-                loss = _loss(policy, train_w.batch(ids).to(dev), _blocks_to_goal(policy, ids, True, dev))
+                loss = _loss(policy, epoch_windows.batch(ids).to(dev), _blocks_to_goal(policy, ids, True, dev))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -261,7 +279,8 @@ def _run(args: argparse.Namespace) -> int:
     model_cfg = ProposalConfig(width=args.width, hidden_layers=args.hidden_layers,
                                horizon_conditioned=args.horizon_conditioned)
     result = train_proposal(args.data, args.out, cfg, model_cfg, args.slots_hash, args.device, args.resume,
-                            args.max_minutes, not args.no_progress, tuple(args.labels), args.init_from)
+                            args.max_minutes, not args.no_progress, tuple(args.labels), args.init_from,
+                            tuple(args.extra_data), args.extra_repeat)
     print(f"summary: proposal policy best val {result['best_val_loss']:.4f} at epoch {result['best_epoch']} "
           f"(zero actions {result['val_loss_of_zero_actions']:.4f}), {result['seconds']:.0f} s; "
           f"checkpoint {args.out / 'best.pt'}")
@@ -291,6 +310,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="each --labels state appears this many times per epoch (default %(default)s)")
     p.add_argument("--init-from", type=Path, default=None, metavar="PROPOSAL.pt",
                    help="start from this trained policy's weights (same --width/--hidden-layers, same slots)")
+    p.add_argument("--extra-data", type=Path, nargs="+", default=(), metavar="DIR",
+                   help="recorded episodes (`wag-plan evaluate --record DIR`, then `wag-plan encode --data DIR`) "
+                        "whose windows and hindsight goals join the expert's every epoch")
+    p.add_argument("--extra-repeat", type=int, default=1,
+                   help="each --extra-data window appears this many times per epoch (default %(default)s)")
     p.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"))
     p.add_argument("--resume", action="store_true")
     p.add_argument("--max-minutes", type=float, default=None,

@@ -31,7 +31,7 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, WindowBatch, future_loss
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.data import (INIT_FROM_STATS_RTOL, MixedWindows, SplitWindows, check_resumable_checkpoint,
-                                    check_trained_on, open_slot_cache, read_dataset_meta, require_slot_cache,
+                                    check_trained_on, extra_windows, open_slot_cache, read_dataset_meta,
                                     resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
@@ -237,34 +237,6 @@ def _init_weights(model: LatentPredictor, options: TrainOptions, encoder_hash: s
     model.load_state_dict(checkpoint["state_dict"])
 
 
-def _extra_windows(options: TrainOptions, encoder_hash: str, n_frames: int, frameskip: int, stats: NormStats,
-                   n_slots: int, slot_dim: int) -> tuple[list[tuple[SplitWindows, int]], MixedWindows]:
-    """The extra datasets' train windows as (windows, ``extra_repeat``) sources of the epoch's mix,
-    and their val windows, read through the main dataset's slot encoder and normalisation (the
-    extra sets are too small, and too unlike the expert's, to define them)."""
-    if options.extra_repeat < 1:
-        raise ValueError(f"--extra-repeat must be >= 1, got {options.extra_repeat}")
-    resolved = [Path(path).resolve() for path in options.extra_data]
-    if len(set(resolved)) < len(resolved):
-        raise ValueError(f"--extra-data names a directory twice: {[str(p) for p in options.extra_data]}; "
-                         "give each dataset once (--extra-repeat weighs them)")
-    train_parts, val_parts = [], []
-    for extra in map(Path, options.extra_data):
-        read_dataset_meta(extra)
-        require_slot_cache(extra, encoder_hash, "--extra-data", "the encoder of --data's", "ENCODER")
-        slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
-        train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats),
-                            options.extra_repeat))
-        val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
-    # A small recorded set may hold no episode as long as a window in one split; the others still count.
-    for split, parts in (("train", train_parts), ("val", val_parts)):
-        if not any(len(windows) for windows, _ in parts):
-            raise ValueError(f"--extra-data's {split} splits hold no window of {n_frames} frames at frameskip "
-                             f"{frameskip}: record longer or more episodes")
-    return ([part for part in train_parts if len(part[0])],
-            MixedWindows([part for part in val_parts if len(part[0])]))
-
-
 def train(options: TrainOptions) -> TrainSummary:
     """Train a predictor; writes RUN_DIR/{best.pt,last.pt,log.csv,log.json}."""
     ctx = init_distributed(options.device)
@@ -296,8 +268,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     extra_val: MixedWindows | None = None
     epoch_windows: SplitWindows | MixedWindows = train_windows
     if options.extra_data:
-        extra_train, extra_val = _extra_windows(options, encoder_hash, n_frames, model_cfg.frameskip, stats,
-                                                model_cfg.n_slots, model_cfg.slot_dim)
+        extra_train, extra_val = extra_windows(options.extra_data, options.extra_repeat, encoder_hash, n_frames,
+                                               model_cfg.frameskip, stats, model_cfg.n_slots, model_cfg.slot_dim)
         epoch_windows = MixedWindows([(train_windows, 1), *extra_train])
         if len(extra_val) < ctx.world_size:
             raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
