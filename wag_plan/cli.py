@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.evaluation.exploitation",
     "wag_plan.evaluation.cost_trace",
     "wag_plan.evaluation.compare",
+    "wag_plan.evaluation.pose_fit",
     "wag_plan.reproduce",
     "wag_plan.aggregate",
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wag_plan.evaluation.config import (COST_OVER, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
+from wag_plan.evaluation.config import (COST_OVER, COST_SPACES, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
                                         LatentCostConfig, PlannerConfig, ProposalQueryConfig, ProtocolConfig,
                                         RuntimeConfig, SLOT_WEIGHTS_HELP, budget_from_flags)
 
@@ -70,6 +70,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
                    help="score a candidate at its last predicted step (the published protocol) or at its best "
                         "one (min; success counts at any step); for the oracle too")
+    p.add_argument("--cost", choices=COST_SPACES, default=_DEFAULT_COST.space,
+                   help="latent: the protocol's MSE to the goal's latents; pose: the oracle's state distance "
+                        "between poses read from the predicted step and from the goal image by the readouts "
+                        "of CHECKPOINT/pose_readout.pt (`wag-plan fit-pose-readout`)")
     p.add_argument("--within-budget", action="store_true",
                    help="score only the predicted blocks inside the episode's remaining env steps (matters "
                         "with --execute-blocks < 5, where late plans reach past the budget); for the oracle too")
@@ -127,7 +131,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight,
-                              slot_weights=args.slot_weights, within_budget=args.within_budget),
+                              slot_weights=args.slot_weights, within_budget=args.within_budget,
+                              space=args.cost),
         proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
         resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision,

@@ -182,6 +182,9 @@ class ProposalQueryConfig:
 COST_OVER: tuple[str, ...] = ("last", "min")
 
 
+COST_SPACES = ("latent", "pose")  # the protocol's latent MSE, or the learned pose cost
+
+
 def _check_cost_over(value: str) -> None:
     if value not in COST_OVER:
         raise ValueError(f"cost_over must be one of {', '.join(COST_OVER)}, got {value!r}")
@@ -202,7 +205,9 @@ class LatentCostConfig:
     that start inside the episode's remaining env steps (the last of them for "last"): a
     replanning agent late in its episode is then not scored on what would happen after the
     budget has run out. Whole plans of the protocol (50 steps, 2 plans of 25) always fit, so
-    it changes nothing there.
+    it changes nothing there. ``space="pose"`` replaces the latent MSE by the learned pose cost
+    (``evaluation.pose_cost``: the oracle's state distance between poses read from the predicted
+    step and from the goal image's latents); the weights above are then unused.
     """
 
     slot_weight: float = 1.0
@@ -211,8 +216,11 @@ class LatentCostConfig:
     proposal_weight: float = 0.0
     slot_weights: tuple[float, ...] | None = None  # any sequence is stored as a tuple of floats
     within_budget: bool = False
+    space: str = "latent"
 
     def __post_init__(self) -> None:
+        if self.space not in COST_SPACES:
+            raise ValueError(f"unknown cost space {self.space!r}; choose one of {', '.join(COST_SPACES)}")
         if min(self.slot_weight, self.proprio_weight) < 0 or self.slot_weight + self.proprio_weight == 0:
             raise ValueError(f"cost weights must be >= 0 and not both 0, got {self}")
         if self.slot_weights is not None:

@@ -20,6 +20,7 @@ from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, 
                                         default_budget)
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.ensemble import load_ensemble
+from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, pose_cost_header
 from wag_plan.evaluation.episodes import EpisodeBundle, build_episodes, load_bundle, valid_start_rows
 from wag_plan.evaluation.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE,
                                               load_latent_model, load_proposal_for)
@@ -185,6 +186,8 @@ def _cost_header(cost: LatentCostConfig | OracleCostConfig) -> dict[str, Any]:
             entries["slot_weights"] = list(entries["slot_weights"])
     if not entries["within_budget"]:
         del entries["within_budget"]
+    if entries.get("space") == "latent":
+        del entries["space"]
     return entries
 
 
@@ -223,6 +226,10 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
             header.update(proposal_query=dataclasses.asdict(opts.proposal_query))
     latent_cost = LatentCost(opts.cost)
     latent_cost.check_slots(model.predictor.config.n_slots)
+    if opts.cost.space == "pose":
+        latent_cost = _pose_cost(opts, model, model_name, device, true_dynamics)
+        digests[POSE_READOUT_FILE] = file_digest(root / POSE_READOUT_FILE)
+        header["cost"] = {**header["cost"], **pose_cost_header(latent_cost.readouts)}
     if true_dynamics:
         agent: LatentPlanningAgent = TrueDynamicsLatentAgent(model, factory, latent_cost, protocol, bundle.render_size,
                                                              bundle.with_target, opts.runtime, proposal)
@@ -230,6 +237,26 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
         agent = LatentPlanningAgent(model, factory if with_planner else None, latent_cost,
                                     protocol, opts.runtime, name=model_name, proposal=proposal)
     return agent, header, digests
+
+
+def _pose_cost(opts: EvaluateOptions, model: Any, model_name: str, device: torch.device,
+               true_dynamics: bool) -> PoseCost:
+    """The pose cost of the checkpoint's readouts, checked against its encoder and predictor."""
+    if model_name != "wag":
+        raise ValueError(f"--cost pose reads the WaG predictor's rollouts; its readouts are not fitted for "
+                         f"--model {model_name}")
+    if opts.ensemble:
+        raise ValueError("--cost pose has a readout fitted on one predictor's rollouts; drop --ensemble")
+    path = Path(opts.checkpoint) / POSE_READOUT_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"--cost pose needs {path}: fit it with `wag-plan fit-pose-readout --checkpoint "
+                                f"{opts.checkpoint} --data DATASET` (the dataset the predictor was trained on)")
+    readouts = PoseReadouts.load(path)
+    cfg = model.predictor.config
+    readouts.check_fits(path, model.encoder.encoder_hash(), file_digest(Path(opts.checkpoint) / PREDICTOR_FILES["wag"]),
+                        cfg.n_slots, cfg.slot_dim)
+    # The latent oracle scores encoded simulator frames: those are read like the goal image.
+    return PoseCost(opts.cost, readouts, device, step_readout="encoder" if true_dynamics else "predicted")
 
 
 def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:

@@ -18,7 +18,8 @@ maps one frame's tokens to agent and block poses; on the held-out windows'
 last future frame it reports the median agent / block error (px), the block
 angle error (rad) and the fraction the success criterion would accept, read
 from the TRUE slots (the encoder's precision, a floor for planning), the
-predicted ones and the copied last history frame.
+predicted ones and the copied last history frame; ``poses_by_step`` holds the
+same at every future step (how fast the prediction falls behind).
 
 Graph (WaG only): which tokens each token hears. For every receiving token,
 the share of (window, step) pairs in which each other token is among its
@@ -137,15 +138,17 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
         loaded.stats.normalize_slots(np.asarray(slots["train"][train_rows], dtype=np.float32)),
         loaded.stats.normalize_proprio(np.load(Path(data_dir) / "train" / "proprio.npy", mmap_mode="r")[train_rows]
                                        .astype(np.float32)), train_state, ridge=readout_ridge)
-    last_rows = frame_rows(split_windows.starts[window_ids], cfg.history_len + cfg.pred_len, cfg.frameskip)[:, -1]
-    truth = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")[last_rows]
-    poses = {name: pose_errors(readout.predict(s_.numpy(), p_.numpy()), truth) for name, (s_, p_) in {
-        "encoder": (true_slots[:, -1], true_proprio[:, -1]),
-        "predicted": (recorded.slots[:, -1], recorded.proprio[:, -1]),
-        "copy": (copy_slots[:, -1], copy_proprio[:, -1])}.items()}
+    future_rows = frame_rows(split_windows.starts[window_ids], cfg.history_len + cfg.pred_len, cfg.frameskip)[:, th:]
+    states = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")
+    sources = {"encoder": (true_slots, true_proprio), "predicted": (recorded.slots, recorded.proprio),
+               "copy": (copy_slots, copy_proprio)}
+    # by_step[name][k]: the errors k + 1 blocks ahead; the planner's cost reads the last (or the best) step.
+    by_step = {name: [pose_errors(readout.predict(s_[:, k].numpy(), p_[:, k].numpy()), states[future_rows[:, k]])
+                      for k in range(cfg.pred_len)] for name, (s_, p_) in sources.items()}
+    poses = {name: rows[-1] for name, rows in by_step.items()}
     result = {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
               "config": cfg.to_dict(), "tokens": tokens, "readout_frames": len(train_rows),
-              "poses_at_last_step": poses}
+              "poses_at_last_step": poses, "poses_by_step": by_step}
     if cfg.to_dict()["predictor"] == "wag":
         result["neighbour_shares"] = neighbour_shares(model, tuple(history), future_actions,
                                                       (*names, "proprio", "action"))
@@ -167,6 +170,13 @@ def _run(args: argparse.Namespace) -> int:
     for name, row in result["poses_at_last_step"].items():
         print(f"{name:10s} {row['agent_px']:9.1f} {row['block_px']:9.1f} {row['angle_rad']:10.3f} "
               f"{row['within_success']:15.1%}")
+    print("the block read out k blocks ahead (median px; predicted / copied last frame / encoder):")
+    by_step = result["poses_by_step"]
+    for k in range(steps):
+        print(f"  k = {k + 1}: {by_step['predicted'][k]['block_px']:6.1f} / {by_step['copy'][k]['block_px']:6.1f} / "
+              f"{by_step['encoder'][k]['block_px']:6.1f} px, within success "
+              f"{by_step['predicted'][k]['within_success']:.1%} / {by_step['copy'][k]['within_success']:.1%} / "
+              f"{by_step['encoder'][k]['within_success']:.1%}")
     for phase, receivers in result.get("neighbour_shares", {}).items():
         names = list(receivers) + ["action"]
         print(f"share of {phase} steps in which the column token is a neighbour of the row token:")
