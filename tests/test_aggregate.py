@@ -11,8 +11,7 @@ import torch
 
 from wag_plan.aggregate import AggregateConfig, aggregate_stages
 from wag_plan.cli import main
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-from wag_plan.evaluation.testing import write_tiny_checkpoint
+from wag_plan.evaluation.testing import encoded_scripted_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -21,10 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A scripted dataset and a tiny checkpoint whose wag.pt was trained on it (as a shipped one is)."""
     root = tmp_path_factory.mktemp("agg")
-    data = write_scripted_dataset(root / "data", ScriptedPushConfig(n_train_episodes=4, n_val_episodes=2,
-                                                                    episode_length=60))
-    ckpt = write_tiny_checkpoint(root / "ckpt", data, models=("wag",))
-    assert main(["encode", "--data", str(data), "--checkpoint", str(ckpt / "encoder.pt"), "--device", "cpu"]) == 0
+    data, ckpt = encoded_scripted_checkpoint(root, train_episodes=4)
     assert main(["train", "--data", str(data), "--out", str(root / "base"), "--epochs", "1", "--batch-size", "8",
                  "--mlp-width", "32", "--pred-len", "5", "--device", "cpu", "--no-progress"]) == 0
     shutil.copyfile(root / "base" / "best.pt", ckpt / "wag.pt")

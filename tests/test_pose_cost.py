@@ -18,8 +18,7 @@ from wag_plan.cli import main
 from wag_plan.evaluation.config import LatentCostConfig
 from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, read_pose
 from wag_plan.evaluation.protocol import LatentState
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-from wag_plan.evaluation.testing import write_tiny_checkpoint
+from wag_plan.evaluation.testing import encoded_scripted_checkpoint, write_tiny_checkpoint
 from wag_plan.model import NormStats, WagConfig, build_predictor, checkpoint_dict
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -63,12 +62,7 @@ def test_a_bad_cost_space_is_refused() -> None:
 
 @pytest.fixture(scope="module")
 def encoded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("pose")
-    data = write_scripted_dataset(root / "data", ScriptedPushConfig(n_train_episodes=2, n_val_episodes=2,
-                                                                   episode_length=60))
-    ckpt = write_tiny_checkpoint(root / "ckpt", data, models=("wag",))
-    assert main(["encode", "--data", str(data), "--checkpoint", str(ckpt / "encoder.pt"), "--device", "cpu"]) == 0
-    return data, ckpt
+    return encoded_scripted_checkpoint(tmp_path_factory.mktemp("pose"))
 
 
 def test_fit_pose_readout_reads_held_out_frames_and_writes_the_checkpoint_file(

@@ -7,6 +7,8 @@
   trained network.
 * :func:`write_tiny_checkpoint` - a loadable checkpoint directory: the state encoder, an
   UNTRAINED tiny predictor (WaG or C-JEPA) and the episode bundle of a dataset.
+* :func:`encoded_scripted_checkpoint` - a scripted dataset, a tiny WaG checkpoint on it, and the
+  dataset's slot cache through that checkpoint's encoder.
 """
 
 from __future__ import annotations
@@ -102,3 +104,18 @@ def write_tiny_checkpoint(out_dir: str | Path, dataset_dir: str | Path, models: 
                           checkpoint_dict(predictor, stats, encoder.encoder_hash(), epoch=0, val_loss=math.nan))
     export_bundle(dataset_dir, out / BUNDLE_FILE)
     return out
+
+
+def encoded_scripted_checkpoint(root: str | Path, train_episodes: int = 2) -> tuple[Path, Path]:
+    """(dataset, checkpoint) under ``root``: a scripted dataset of 60-step episodes (2 val), a
+    tiny WaG checkpoint on it, and the dataset encoded with its encoder (`wag-plan encode`)."""
+    from wag_plan.cli import main
+    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+
+    root = Path(root)
+    data = write_scripted_dataset(root / "data", ScriptedPushConfig(n_train_episodes=train_episodes,
+                                                                    n_val_episodes=2, episode_length=60))
+    checkpoint = write_tiny_checkpoint(root / "ckpt", data, models=("wag",))
+    if main(["encode", "--data", str(data), "--checkpoint", str(checkpoint / ENCODER_FILE), "--device", "cpu"]) != 0:
+        raise RuntimeError(f"wag-plan encode failed on {data}")
+    return data, checkpoint
