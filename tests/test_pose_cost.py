@@ -48,6 +48,13 @@ def test_the_pose_cost_is_the_oracles_state_distance_between_read_poses() -> Non
     np.testing.assert_allclose(got, pos / 20 + angle / (math.pi / 9), rtol=1e-4)
     same = LatentState(torch.tensor(slots[:1], dtype=torch.float32), torch.tensor(proprio[:1], dtype=torch.float32))
     assert float(cost(same, same)) < 1e-4
+    # Encoded frames are read with the encoder readout, predictions with the rollout one.
+    readouts = _identity_readouts()
+    shifted = PoseReadouts(readouts.encoder, readouts.predicted.copy(), "h", "d", {})
+    shifted.predicted[6, 2] = 30.0  # the rollout readout adds 30 px to the block's x
+    two = PoseCost(LatentCostConfig(space="pose"), shifted, "cpu")
+    assert float(two.of_encoded(same, same)) < 1e-4
+    assert float(two(same, same)) == pytest.approx(30 / 20, rel=1e-4)
     # Differentiable, for the gradient planners.
     x = torch.tensor(slots, dtype=torch.float32, requires_grad=True)
     read_pose(x, torch.tensor(proprio, dtype=torch.float32), torch.tensor(_identity_readouts().encoder,

@@ -40,6 +40,11 @@ class LatentCost:
         proprio = (predicted.proprio - goal.proprio).square().mean(dim=-1)
         return self.config.slot_weight * slot + self.config.proprio_weight * proprio
 
+    def of_encoded(self, encoded: LatentState, goal: LatentState) -> Tensor:
+        """The cost of ENCODED frames (not predictions) against the goal, (B,); the latent cost reads
+        both alike (the pose cost does not)."""
+        return self(encoded, goal)
+
     @property
     def reads_last_step_only(self) -> bool:
         """Whether ``of_rollout`` reads nothing but the last step (so a rollout may skip the others)."""

@@ -123,6 +123,10 @@ class PoseCost(LatentCost):
         angle_error = torch.atan2(torch.sin(turn), torch.cos(turn)).abs()
         return pos_error / SUCCESS_POS_PX + angle_error / SUCCESS_ANGLE_RAD
 
+    def of_encoded(self, encoded: LatentState, goal: LatentState) -> Tensor:
+        """Encoded frames are read by the encoder readout, whatever the scored steps' readout."""
+        return PoseCost(self.config, self.readouts, self.goal_weights.device, step_readout="encoder")(encoded, goal)
+
 
 def pose_cost_header(readouts: PoseReadouts) -> dict[str, Any]:
     """What results record of the pose cost (part of the resume fingerprint)."""
