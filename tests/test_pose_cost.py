@@ -95,6 +95,9 @@ def test_fit_pose_readout_reads_held_out_frames_and_writes_the_checkpoint_file(
     assert readouts.encoder_hash == FAKE_HASH
     assert main([*args, "--out", str(tmp_path / "again.pt")]) == 0
     assert np.array_equal(PoseReadouts.load(tmp_path / "again.pt").predicted, readouts.predicted)  # seeded
+    # Nothing to fit on is refused before anything is written.
+    assert main([*args, "--frames", "0", "--out", str(tmp_path / "none.pt")]) == 2
+    assert "--frames" in capsys.readouterr().err and not (tmp_path / "none.pt").exists()
 
 
 def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tmp_path: Path,

@@ -116,16 +116,19 @@ class PoseCost(LatentCost):
 
     def __call__(self, predicted: LatentState, goal: LatentState) -> Tensor:
         """predicted, goal: slots (B or 1, S, D), proprio (B or 1, 4) -> costs (B,)."""
-        step = read_pose(predicted.slots.float(), predicted.proprio.float(), self.step_weights)
+        return self._distance(predicted, self.step_weights, goal)
+
+    def of_encoded(self, encoded: LatentState, goal: LatentState) -> Tensor:
+        """Encoded frames are read by the encoder readout, whatever the scored steps' readout."""
+        return self._distance(encoded, self.goal_weights, goal)
+
+    def _distance(self, state: LatentState, weights: Tensor, goal: LatentState) -> Tensor:
+        step = read_pose(state.slots.float(), state.proprio.float(), weights)
         target = read_pose(goal.slots.float(), goal.proprio.float(), self.goal_weights)
         pos_error = (step[..., :4] - target[..., :4]).square().sum(dim=-1).clamp_min(1e-12).sqrt()
         turn = step[..., 4] - target[..., 4]
         angle_error = torch.atan2(torch.sin(turn), torch.cos(turn)).abs()
         return pos_error / SUCCESS_POS_PX + angle_error / SUCCESS_ANGLE_RAD
-
-    def of_encoded(self, encoded: LatentState, goal: LatentState) -> Tensor:
-        """Encoded frames are read by the encoder readout, whatever the scored steps' readout."""
-        return PoseCost(self.config, self.readouts, self.goal_weights.device, step_readout="encoder")(encoded, goal)
 
 
 def pose_cost_header(readouts: PoseReadouts) -> dict[str, Any]:

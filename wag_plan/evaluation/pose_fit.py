@@ -17,6 +17,7 @@ atomically to ``CHECKPOINT/pose_readout.pt`` (or ``--out``), which ``evaluate --
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -44,23 +45,17 @@ def _rollout_poses(predictor: Any, windows: Any, ids: np.ndarray) -> tuple[np.nd
     return np.concatenate(slots), np.concatenate(proprio)
 
 
-def _future_states(data_dir: Path, split: str, windows: Any, ids: np.ndarray, cfg: Any) -> np.ndarray:
-    """Recorded states (n, T_p, 7) at the predicted steps of the windows ``ids``."""
-    from wag_plan.data.windows import frame_rows
-
-    rows = frame_rows(windows.starts[ids], cfg.history_len + cfg.pred_len, cfg.frameskip)[:, cfg.history_len:]
-    states = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")
-    return np.asarray(states[rows.reshape(-1)]).reshape(*rows.shape, -1)
-
-
 @torch.inference_mode()
 def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000, windows: int = 8_192,
                       val_windows: int = 1_024, ridge: float = 1.0, seed: int = 0) -> PoseReadouts:
     """The two readouts of ``checkpoint_dir``'s encoder and WaG predictor, fitted on ``data_dir``."""
     from wag_plan.model import load_predictor
-    from wag_plan.model.pose_readout import PoseReadout, pose_errors
+    from wag_plan.model.pose_readout import PoseReadout, errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache, require_slot_cache
 
+    if min(frames, windows, val_windows) < 1 or ridge <= 0:
+        raise ValueError(f"--frames, --windows and --val-windows must be >= 1 and --ridge > 0; got {frames}, "
+                         f"{windows}, {val_windows} and {ridge}")
     started = time.monotonic()
     predictor_path = Path(checkpoint_dir) / PREDICTOR_FILES["wag"]
     loaded = load_predictor(predictor_path)
@@ -70,34 +65,27 @@ def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000
     rng = np.random.default_rng(seed)
     n_frames = cfg.history_len + cfg.pred_len
 
-    train_rows = np.sort(rng.choice(len(slots["train"]), min(frames, len(slots["train"])), replace=False))
-    frame_proprio = np.load(Path(data_dir) / "train" / "proprio.npy", mmap_mode="r")[train_rows]
-    encoder = PoseReadout.fit(stats.normalize_slots(np.asarray(slots["train"][train_rows], dtype=np.float32)),
-                              stats.normalize_proprio(np.asarray(frame_proprio, dtype=np.float32)),
-                              np.load(Path(data_dir) / "train" / "state.npy", mmap_mode="r")[train_rows], ridge)
+    encoder, n_fitted_frames = fit_frame_readout(Path(data_dir), slots["train"], stats, frames, rng, ridge)
 
     train_windows = SplitWindows(Path(data_dir), "train", slots["train"], n_frames, cfg.frameskip, stats)
     fit_ids = np.sort(rng.choice(len(train_windows), min(windows, len(train_windows)), replace=False))
     pred_slots, pred_proprio = _rollout_poses(predictor, train_windows, fit_ids)
-    fit_states = _future_states(Path(data_dir), "train", train_windows, fit_ids, cfg)
+    fit_states = future_states(Path(data_dir), "train", train_windows.starts[fit_ids], cfg.history_len,
+                               cfg.pred_len, cfg.frameskip)
     predicted = PoseReadout.fit(pred_slots.reshape(-1, *pred_slots.shape[2:]), pred_proprio.reshape(-1, 4),
                                 fit_states.reshape(-1, fit_states.shape[-1]), ridge)
 
     val = SplitWindows(Path(data_dir), "val", slots["val"], n_frames, cfg.frameskip, stats)
     val_ids = np.sort(rng.choice(len(val), min(val_windows, len(val)), replace=False))
     val_slots, val_proprio = _rollout_poses(predictor, val, val_ids)
-    val_states = _future_states(Path(data_dir), "val", val, val_ids, cfg)
+    val_states = future_states(Path(data_dir), "val", val.starts[val_ids], cfg.history_len, cfg.pred_len,
+                               cfg.frameskip)
     true = val.batch(val_ids)
     true_slots, true_proprio = true.slots[:, cfg.history_len:].numpy(), true.proprio[:, cfg.history_len:].numpy()
-    held_out = {
-        "encoder_on_encoded_frames": [pose_errors(encoder.predict(true_slots[:, k], true_proprio[:, k]),
-                                                  val_states[:, k]) for k in range(cfg.pred_len)],
-        "predicted_on_rollouts": [pose_errors(predicted.predict(val_slots[:, k], val_proprio[:, k]), val_states[:, k])
-                                  for k in range(cfg.pred_len)],
-        "encoder_on_rollouts": [pose_errors(encoder.predict(val_slots[:, k], val_proprio[:, k]), val_states[:, k])
-                                for k in range(cfg.pred_len)],
-    }
-    fit = {"data": str(data_dir), "frames": int(len(train_rows)), "windows": int(len(fit_ids)),
+    held_out = {"encoder_on_encoded_frames": errors_by_step(encoder, true_slots, true_proprio, val_states),
+                "predicted_on_rollouts": errors_by_step(predicted, val_slots, val_proprio, val_states),
+                "encoder_on_rollouts": errors_by_step(encoder, val_slots, val_proprio, val_states)}
+    fit = {"data": str(data_dir), "frames": int(n_fitted_frames), "windows": int(len(fit_ids)),
            "val_windows": int(len(val_ids)), "ridge": float(ridge), "seed": int(seed),
            "predictor": str(predictor_path), "held_out_by_step": held_out,
            "seconds": round(time.monotonic() - started, 1)}
@@ -110,7 +98,7 @@ def _run(args: argparse.Namespace) -> int:
         readouts = fit_pose_readouts(args.checkpoint, args.data, args.frames, args.windows, args.val_windows,
                                      args.ridge, args.seed)
     except (ValueError, FileNotFoundError) as err:
-        print(f"wag-plan fit-pose-readout: {err}")
+        print(f"wag-plan fit-pose-readout: {err}", file=sys.stderr)
         return 2
     out = args.out or args.checkpoint / POSE_READOUT_FILE
     readouts.save(out)

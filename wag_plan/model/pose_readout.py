@@ -4,13 +4,16 @@ The planner compares latents, but success is judged in pixels (20 px, pi/9). To
 say how precisely a latent state *locates* the objects, a ridge regression maps
 one frame's normalised slots and z-scored proprio to the agent's x, y and the
 block's x, y, cos(angle), sin(angle); its errors on held-out frames are the
-encoder's precision (true slots) or the predictor's (predicted slots). A
-diagnostic only: nothing in planning uses it.
+encoder's precision (true slots) or the predictor's (predicted slots).
+`wag-plan probe-predictor` reports them; the pose cost (``evaluation.pose_cost``) plans on
+two such readouts fitted by `wag-plan fit-pose-readout`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,3 +68,32 @@ def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     within = (joint < SUCCESS_POS_PX) & (angle < SUCCESS_ANGLE_RAD)
     return {"agent_px": float(np.median(agent)), "block_px": float(np.median(block)),
             "angle_rad": float(np.median(angle)), "within_success": float(within.mean())}
+
+
+def fit_frame_readout(data_dir: Path, train_slots: np.ndarray, stats: Any, frames: int, rng: np.random.Generator,
+                      ridge: float) -> tuple[PoseReadout, int]:
+    """A readout of encoded frames: ``frames`` train rows drawn with ``rng``, their cached slots
+    ``train_slots`` (N, S, D) normalised by ``stats`` (a ``NormStats``) and z-scored proprio -> their
+    recorded poses. Returns the readout and the number of frames it was fitted on."""
+    rows = np.sort(rng.choice(len(train_slots), min(frames, len(train_slots)), replace=False))
+    proprio = np.load(Path(data_dir) / "train" / "proprio.npy", mmap_mode="r")[rows]
+    readout = PoseReadout.fit(stats.normalize_slots(np.asarray(train_slots[rows], dtype=np.float32)),
+                              stats.normalize_proprio(np.asarray(proprio, dtype=np.float32)),
+                              np.load(Path(data_dir) / "train" / "state.npy", mmap_mode="r")[rows], ridge=ridge)
+    return readout, len(rows)
+
+
+def future_states(data_dir: Path, split: str, starts: np.ndarray, history_len: int, pred_len: int,
+                  frameskip: int) -> np.ndarray:
+    """Recorded states (n, pred_len, 7) of the future frames of windows starting at ``starts``."""
+    from wag_plan.data.windows import frame_rows
+
+    rows = frame_rows(starts, history_len + pred_len, frameskip)[:, history_len:]
+    states = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")
+    return np.asarray(states[rows.reshape(-1)]).reshape(*rows.shape, -1)
+
+
+def errors_by_step(readout: PoseReadout, slots: np.ndarray, proprio: np.ndarray,
+                   states: np.ndarray) -> list[dict[str, float]]:
+    """``pose_errors`` of the readout at every step: slots (n, T, S, D), proprio (n, T, 4), states (n, T, >=5)."""
+    return [pose_errors(readout.predict(slots[:, k], proprio[:, k]), states[:, k]) for k in range(states.shape[1])]

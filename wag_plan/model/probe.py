@@ -96,9 +96,8 @@ def neighbour_shares(model: torch.nn.Module, history: tuple[torch.Tensor, ...], 
 def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, seed: int = 0,
                     split: str = "val", readout_frames: int = 40_000, readout_ridge: float = 1.0) -> dict[str, Any]:
     """The table above as a dict: ``{token: {pred_mse, copy_mse, action_effect}}`` plus counts."""
-    from wag_plan.data.windows import frame_rows
     from wag_plan.model import load_predictor
-    from wag_plan.model.pose_readout import PoseReadout, pose_errors
+    from wag_plan.model.pose_readout import errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache
 
     loaded = load_predictor(predictor_path)
@@ -132,22 +131,16 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                          "action_effect": mse(recorded.proprio, shuffled.proprio)}
 
     # Poses in pixels, through a readout fitted on the train split.
-    train_rows = np.sort(rng.choice(len(slots["train"]), min(readout_frames, len(slots["train"])), replace=False))
-    train_state = np.load(Path(data_dir) / "train" / "state.npy", mmap_mode="r")[train_rows]
-    readout = PoseReadout.fit(
-        loaded.stats.normalize_slots(np.asarray(slots["train"][train_rows], dtype=np.float32)),
-        loaded.stats.normalize_proprio(np.load(Path(data_dir) / "train" / "proprio.npy", mmap_mode="r")[train_rows]
-                                       .astype(np.float32)), train_state, ridge=readout_ridge)
-    future_rows = frame_rows(split_windows.starts[window_ids], cfg.history_len + cfg.pred_len, cfg.frameskip)[:, th:]
-    states = np.load(Path(data_dir) / split / "state.npy", mmap_mode="r")
+    readout, n_readout = fit_frame_readout(Path(data_dir), slots["train"], loaded.stats, readout_frames, rng,
+                                           readout_ridge)
+    states = future_states(Path(data_dir), split, split_windows.starts[window_ids], th, cfg.pred_len, cfg.frameskip)
     sources = {"encoder": (true_slots, true_proprio), "predicted": (recorded.slots, recorded.proprio),
                "copy": (copy_slots, copy_proprio)}
     # by_step[name][k]: the errors k + 1 blocks ahead; the planner's cost reads the last (or the best) step.
-    by_step = {name: [pose_errors(readout.predict(s_[:, k].numpy(), p_[:, k].numpy()), states[future_rows[:, k]])
-                      for k in range(cfg.pred_len)] for name, (s_, p_) in sources.items()}
+    by_step = {name: errors_by_step(readout, s_.numpy(), p_.numpy(), states) for name, (s_, p_) in sources.items()}
     poses = {name: rows[-1] for name, rows in by_step.items()}
     result = {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
-              "config": cfg.to_dict(), "tokens": tokens, "readout_frames": len(train_rows),
+              "config": cfg.to_dict(), "tokens": tokens, "readout_frames": n_readout,
               "poses_at_last_step": poses, "poses_by_step": by_step}
     if cfg.to_dict()["predictor"] == "wag":
         result["neighbour_shares"] = neighbour_shares(model, tuple(history), future_actions,
