@@ -98,6 +98,8 @@ def test_fit_pose_readout_reads_held_out_frames_and_writes_the_checkpoint_file(
     # Nothing to fit on is refused before anything is written.
     assert main([*args, "--frames", "0", "--out", str(tmp_path / "none.pt")]) == 2
     assert "--frames" in capsys.readouterr().err and not (tmp_path / "none.pt").exists()
+    # So is an --out that names a folder, before the fit rather than after it.
+    assert main([*args, "--out", str(tmp_path)]) == 2 and "is a folder" in capsys.readouterr().err
 
 
 def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tmp_path: Path,
@@ -125,3 +127,18 @@ def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tm
     (other / POSE_READOUT_FILE).unlink()
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(other), "--cost", "pose", *FAST]) == 2
     assert "fit-pose-readout" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--model", "oracle", "--planner", "cem-policy"], "scores none"),
+    (["--planner", "noop"], "scores none"),
+    (["--model", "cjepa"], "not fitted for --model cjepa"),
+    (["--ensemble", "x.pt"], "drop --ensemble"),
+    (["--planner", "policy"], "would change nothing"),
+])
+def test_the_pose_cost_is_refused_where_no_plan_is_scored_with_it(tmp_path: Path, flags: list[str], says: str,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    # Refused before any file is read: the checkpoint folder does not even exist.
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(tmp_path / "none"), "--cost", "pose", *flags,
+                 *FAST]) == 2
+    assert says in capsys.readouterr().err

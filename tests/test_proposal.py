@@ -153,6 +153,8 @@ def test_extra_data_windows_join_every_epoch_with_their_own_hindsight_goals(data
                        progress=False, extra_data=(extra,), extra_repeat=2)
     with pytest.raises(FileNotFoundError, match="meta.json not found"):
         train_proposal(data_dir, tmp_path / "bad", cfg, TINY, progress=False, extra_data=(tmp_path / "plain",))
+    with pytest.raises(ValueError, match="--data's own directory"):
+        train_proposal(data_dir, tmp_path / "self", cfg, TINY, progress=False, extra_data=(data_dir,))
 
 
 def test_cli_prints_a_summary(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

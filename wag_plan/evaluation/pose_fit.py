@@ -11,7 +11,8 @@ seed). The held-out errors (median px / rad, and the share the success criterion
 are measured on ``--val-windows`` windows of the val split: the encoder readout on the true
 frames, the predicted readout at every rollout step, and, for comparison, the encoder readout on
 the predicted slots (what reading a prediction as if it were an encoded frame gives). Written
-atomically to ``CHECKPOINT/pose_readout.pt`` (or ``--out``), which ``evaluate --cost pose`` reads.
+atomically to ``CHECKPOINT/pose_readout.pt``, the one file ``evaluate --cost pose`` reads; ``--out``
+writes it elsewhere instead (to compare fits, then copy the chosen one into the checkpoint).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wag_plan.data.windows import window_span
 from wag_plan.device import apply_threads
 from wag_plan.evaluation.latent_model import PREDICTOR_FILES
 from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseReadouts
@@ -43,6 +45,13 @@ def _rollout_poses(predictor: Any, windows: Any, ids: np.ndarray) -> tuple[np.nd
         slots.append(rollout.slots.numpy())
         proprio.append(rollout.proprio.numpy())
     return np.concatenate(slots), np.concatenate(proprio)
+
+
+def _require_windows(windows: Any, split: str, n_frames: int, frameskip: int) -> None:
+    if len(windows) == 0:
+        raise ValueError(f"the {split} split has no window of {n_frames} frames at frameskip {frameskip} (every "
+                         f"episode is shorter than {window_span(n_frames, frameskip)} steps); fit on a dataset with "
+                         "longer episodes")
 
 
 @torch.inference_mode()
@@ -68,6 +77,7 @@ def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000
     encoder, n_fitted_frames = fit_frame_readout(Path(data_dir), slots["train"], stats, frames, rng, ridge)
 
     train_windows = SplitWindows(Path(data_dir), "train", slots["train"], n_frames, cfg.frameskip, stats)
+    _require_windows(train_windows, "train", n_frames, cfg.frameskip)
     fit_ids = np.sort(rng.choice(len(train_windows), min(windows, len(train_windows)), replace=False))
     pred_slots, pred_proprio = _rollout_poses(predictor, train_windows, fit_ids)
     fit_states = future_states(Path(data_dir), "train", train_windows.starts[fit_ids], cfg.history_len,
@@ -76,6 +86,7 @@ def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000
                                 fit_states.reshape(-1, fit_states.shape[-1]), ridge)
 
     val = SplitWindows(Path(data_dir), "val", slots["val"], n_frames, cfg.frameskip, stats)
+    _require_windows(val, "val", n_frames, cfg.frameskip)
     val_ids = np.sort(rng.choice(len(val), min(val_windows, len(val)), replace=False))
     val_slots, val_proprio = _rollout_poses(predictor, val, val_ids)
     val_states = future_states(Path(data_dir), "val", val.starts[val_ids], cfg.history_len, cfg.pred_len,
@@ -94,13 +105,17 @@ def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000
 
 def _run(args: argparse.Namespace) -> int:
     apply_threads(args.threads)
+    out = args.out or args.checkpoint / POSE_READOUT_FILE
+    if out.is_dir():  # found now, not after minutes of fitting
+        print(f"wag-plan fit-pose-readout: --out {out} is a folder; name the file to write (e.g. "
+              f"{out / POSE_READOUT_FILE})", file=sys.stderr)
+        return 2
     try:
         readouts = fit_pose_readouts(args.checkpoint, args.data, args.frames, args.windows, args.val_windows,
                                      args.ridge, args.seed)
     except (ValueError, FileNotFoundError) as err:
         print(f"wag-plan fit-pose-readout: {err}", file=sys.stderr)
         return 2
-    out = args.out or args.checkpoint / POSE_READOUT_FILE
     readouts.save(out)
     held = readouts.fit["held_out_by_step"]
     print("held-out median errors k blocks ahead, block px / angle rad / share within the success criterion:")

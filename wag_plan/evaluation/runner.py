@@ -83,9 +83,24 @@ class EvaluateOptions:
         if self.ensemble and (self.model in SIMULATOR_MODELS or self.planner in MODEL_FREE_PLANNERS):
             raise ValueError(f"--ensemble averages the latent cost of several predictors, but --model {self.model} "
                              f"--planner {self.planner} scores no plan with a latent model; drop --ensemble")
+        if self.cost.space == "pose":
+            self._check_pose_cost_is_read()
         if self.rollout_precision not in ROLLOUT_PRECISIONS:
             raise ValueError(f"unknown rollout precision {self.rollout_precision!r}; choose one of "
                              f"{', '.join(ROLLOUT_PRECISIONS)}")
+
+    def _check_pose_cost_is_read(self) -> None:
+        """Refuse ``--cost pose`` where no plan is scored with it, rather than demand its readout
+        file (and fingerprint it) for nothing. ``--planner policy`` is refused in ``evaluate`` only:
+        check-exploitation ranks the policy's neighbours with the cost."""
+        if self.model == "oracle" or self.planner in MODEL_FREE_PLANNERS:
+            raise ValueError(f"--cost pose scores latent rollouts, but --model {self.model} --planner {self.planner} "
+                             "scores none (the oracle plans on the true state's cost); drop --cost pose")
+        if self.model == "cjepa":
+            raise ValueError("--cost pose reads the WaG predictor's rollouts; its readouts are not fitted for "
+                             "--model cjepa")
+        if self.ensemble:
+            raise ValueError("--cost pose has a readout fitted on one predictor's rollouts; drop --ensemble")
 
     @property
     def model_free(self) -> bool:
@@ -227,7 +242,7 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     latent_cost = LatentCost(opts.cost)
     latent_cost.check_slots(model.predictor.config.n_slots)
     if opts.cost.space == "pose":
-        latent_cost = _pose_cost(opts, model, model_name, device, true_dynamics)
+        latent_cost = _pose_cost(opts, model, device, true_dynamics)
         digests[POSE_READOUT_FILE] = file_digest(root / POSE_READOUT_FILE)
         header["cost"] = {**header["cost"], **pose_cost_header(latent_cost.readouts)}
     if true_dynamics:
@@ -239,14 +254,9 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     return agent, header, digests
 
 
-def _pose_cost(opts: EvaluateOptions, model: Any, model_name: str, device: torch.device,
+def _pose_cost(opts: EvaluateOptions, model: Any, device: torch.device,
                true_dynamics: bool) -> PoseCost:
     """The pose cost of the checkpoint's readouts, checked against its encoder and predictor."""
-    if model_name != "wag":
-        raise ValueError(f"--cost pose reads the WaG predictor's rollouts; its readouts are not fitted for "
-                         f"--model {model_name}")
-    if opts.ensemble:
-        raise ValueError("--cost pose has a readout fitted on one predictor's rollouts; drop --ensemble")
     path = Path(opts.checkpoint) / POSE_READOUT_FILE
     if not path.is_file():
         raise FileNotFoundError(f"--cost pose needs {path}: fit it with `wag-plan fit-pose-readout --checkpoint "
@@ -265,6 +275,9 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     if opts.ensemble and opts.planner == "policy":
         # (check-exploitation does rank the policy's neighbours with the ensemble's cost.)
         raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --ensemble "
+                         "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
+    if opts.cost.space == "pose" and opts.planner == "policy":
+        raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --cost pose "
                          "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
     protocol = opts.protocol
     bundle_path = episodes_path(opts)

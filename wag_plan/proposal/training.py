@@ -161,8 +161,9 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
                          f">= one batch ({cfg.batch_size}) of train and one val window")
     epoch_windows: SplitWindows | MixedWindows = train_w
     if extra_data:
+        # The policy is validated on the expert's val split alone, so the extra sets need no val window.
         extra_train, _ = extra_windows(extra_data, extra_repeat, encoder_hash, n_frames, model_cfg.frameskip, stats,
-                                       model_cfg.n_slots, model_cfg.slot_dim)
+                                       model_cfg.n_slots, model_cfg.slot_dim, main_data=data_dir, with_val=False)
         epoch_windows = MixedWindows([(train_w, 1), *extra_train])
     # What the run trains on besides the expert, checked again on --resume.
     sources = {"labels": [str(d) for d in labels], "init_from": None if init_from is None else str(init_from),

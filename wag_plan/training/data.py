@@ -174,10 +174,12 @@ class MixedWindows:
 
 
 def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash: str, n_frames: int, frameskip: int,
-                  stats: NormStats, n_slots: int, slot_dim: int) -> tuple[list[tuple[SplitWindows, int]], MixedWindows]:
+                  stats: NormStats, n_slots: int, slot_dim: int, *, main_data: Path,
+                  with_val: bool = True) -> tuple[list[tuple[SplitWindows, int]], MixedWindows | None]:
     """Recorded datasets (``--extra-data``) as sources of an epoch's mix: their train windows as
-    (windows, ``repeat``) pairs, and their val windows pooled. They are read through the main
-    dataset's slot encoder and normalisation: the extra sets are too small, and too unlike the
+    (windows, ``repeat``) pairs, and, ``with_val``, their val windows pooled (else None: a caller
+    that validates on ``main_data`` alone needs no extra val window). They are read through the
+    main dataset's slot encoder and normalisation: the extra sets are too small, and too unlike the
     expert's, to define them."""
     if repeat < 1:
         raise ValueError(f"--extra-repeat must be >= 1, got {repeat}")
@@ -185,17 +187,21 @@ def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash
     if len(set(resolved)) < len(resolved):
         raise ValueError(f"--extra-data names a directory twice: {[str(p) for p in dirs]}; "
                          "give each dataset once (--extra-repeat weighs them)")
+    if Path(main_data).resolve() in resolved:
+        raise ValueError(f"--extra-data names --data's own directory {main_data}: its windows are in every epoch "
+                         "already; give only other datasets")
     train_parts, val_parts = [], []
     for extra in map(Path, dirs):
         read_dataset_meta(extra)
         require_slot_cache(extra, encoder_hash, "--extra-data", "the encoder of --data's", "ENCODER")
         slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
         train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats), repeat))
-        val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
+        if with_val:
+            val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
     # A small recorded set may hold no episode as long as a window in one split; the others still count.
     for split, parts in (("train", train_parts), ("val", val_parts)):
-        if not any(len(windows) for windows, _ in parts):
+        if (split == "train" or with_val) and not any(len(windows) for windows, _ in parts):
             raise ValueError(f"--extra-data's {split} splits hold no window of {n_frames} frames at frameskip "
                              f"{frameskip}: record longer or more episodes")
     return ([part for part in train_parts if len(part[0])],
-            MixedWindows([part for part in val_parts if len(part[0])]))
+            MixedWindows([part for part in val_parts if len(part[0])]) if with_val else None)

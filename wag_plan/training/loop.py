@@ -269,7 +269,9 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     epoch_windows: SplitWindows | MixedWindows = train_windows
     if options.extra_data:
         extra_train, extra_val = extra_windows(options.extra_data, options.extra_repeat, encoder_hash, n_frames,
-                                               model_cfg.frameskip, stats, model_cfg.n_slots, model_cfg.slot_dim)
+                                               model_cfg.frameskip, stats, model_cfg.n_slots, model_cfg.slot_dim,
+                                               main_data=options.data_dir)
+        assert extra_val is not None  # with_val
         epoch_windows = MixedWindows([(train_windows, 1), *extra_train])
         if len(extra_val) < ctx.world_size:
             raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
