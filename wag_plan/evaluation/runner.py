@@ -272,13 +272,13 @@ def _pose_cost(opts: EvaluateOptions, model: Any, device: torch.device,
 def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     """Run (or resume) the evaluation; print the table; write ``OUT/results.json``. Returns the summary."""
     t0 = time.perf_counter()
-    if opts.ensemble and opts.planner == "policy":
-        # (check-exploitation does rank the policy's neighbours with the ensemble's cost.)
-        raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --ensemble "
-                         "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
-    if opts.cost.space == "pose" and opts.planner == "policy":
-        raise ValueError("--planner policy executes the proposal policy's actions and scores none, so --cost pose "
-                         "would change nothing; drop it or choose a planner that searches (e.g. icem-policy)")
+    # Refused here, not in EvaluateOptions: check-exploitation ranks the policy's neighbours with these costs.
+    unscored = [flag for flag, given in (("--ensemble", bool(opts.ensemble)), ("--cost pose", opts.cost.space == "pose"))
+                if given]
+    if opts.planner == "policy" and unscored:
+        raise ValueError(f"--planner policy executes the proposal policy's actions and scores none, so "
+                         f"{' and '.join(unscored)} would change nothing; drop {'it' if len(unscored) == 1 else 'them'} "
+                         "or choose a planner that searches (e.g. icem-policy)")
     protocol = opts.protocol
     bundle_path = episodes_path(opts)
     bundle = load_bundle(bundle_path)

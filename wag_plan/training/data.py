@@ -199,8 +199,8 @@ def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash
         if with_val:
             val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
     # A small recorded set may hold no episode as long as a window in one split; the others still count.
-    for split, parts in (("train", train_parts), ("val", val_parts)):
-        if (split == "train" or with_val) and not any(len(windows) for windows, _ in parts):
+    for split, parts in [("train", train_parts)] + ([("val", val_parts)] if with_val else []):
+        if not any(len(windows) for windows, _ in parts):
             raise ValueError(f"--extra-data's {split} splits hold no window of {n_frames} frames at frameskip "
                              f"{frameskip}: record longer or more episodes")
     return ([part for part in train_parts if len(part[0])],
