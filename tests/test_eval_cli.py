@@ -179,14 +179,71 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
                  "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert "summary: seed 0" in capsys.readouterr().out
-    assert 1 <= result["episodes"] == len(result["records"]) <= 3  # episodes solved at step 0 have no plan
-    for row in result["records"]:
+    rows = result["records"]
+    assert 1 <= result["episodes"] == len(rows) <= 3  # episodes solved at step 0 have no plan
+    for row in rows:
         assert all(np.isfinite(row[k]) for k in ("cost_plan", "cost_recorded", "cost_zero"))
-    assert 0.0 <= result["plan_beats_recorded"] <= 1.0
+    # The summary is the records' aggregate, not a figure computed apart from them.
+    assert result["plan_beats_recorded"] == pytest.approx(np.mean([r["cost_plan"] < r["cost_recorded"] for r in rows]))
+    assert result["success_rate"] == pytest.approx(np.mean([r["success"] for r in rows]))
+    for key in ("plan", "recorded", "zero"):
+        assert result["mean_cost"][key] == pytest.approx(np.mean([r[f"cost_{key}"] for r in rows]))
     ranking = result["ranking"]
-    assert ranking["candidates"] == 4 and -1.0 <= ranking["spearman"] <= 1.0 and -1.0 <= ranking["encoder_spearman"] <= 1.0
-    assert ranking["true_cost_best"] <= min(ranking["true_cost_mean"], ranking["true_cost_plan"])
-    assert all(row["true_cost_best"] <= row["true_cost_model_choice"] for row in result["records"])
+    assert ranking["candidates"] == 4
+    for key in ("spearman", "encoder_spearman", "true_cost_best", "true_cost_plan"):
+        assert ranking[key] == pytest.approx(np.nanmean([r[key] for r in rows]))
+
+
+def test_spearman_is_the_rank_correlation():
+    from wag_plan.evaluation.exploitation import _spearman
+
+    a = np.array([0.3, 1.7, -2.0, 5.0, 0.9])
+    assert _spearman(a, a ** 3) == pytest.approx(1.0)  # monotone: ranks agree
+    assert _spearman(a, -np.exp(a)) == pytest.approx(-1.0)
+    # ranks (1, 3, 0, 4, 2) against (0, 1, 2, 3, 4): sum(d^2) = 1 + 4 + 4 + 1 + 4 = 14, so 1 - 6 * 14 / (5 * 24) = 0.3
+    assert _spearman(a, np.arange(5.0)) == pytest.approx(0.3)
+
+
+class _RecordedActionsAgent:
+    """Plans exactly the recorded actions of each episode; otherwise the wrapped latent agent."""
+
+    def __init__(self, agent, recorded: np.ndarray) -> None:
+        self._agent, self._recorded = agent, recorded
+
+    def __getattr__(self, name):
+        return getattr(self._agent, name)
+
+    def plan(self, request, plan_index: int) -> np.ndarray:
+        return self._recorded[[int(i) for i in request.problem_ids]]
+
+
+def test_exploitation_probe_scores_the_chosen_plan_and_executes_it_in_the_ranking(checkpoint):
+    """With the recorded actions as the plan, 'plan' and 'recorded' cost the same in the model, and the
+    ranking's candidate 0 (the plan, denormalised and executed in its own simulator) reaches the goal:
+    a mix-up of normalisation, episode order or candidate layout would fail here."""
+    from wag_plan.evaluation.config import ProtocolConfig
+    from wag_plan.evaluation.episodes import build_episodes, load_bundle
+    from wag_plan.evaluation.exploitation import (CandidateRanking, ExploitationProbe,
+                                                  recorded_relative_actions)
+    from wag_plan.evaluation.loop import run_seed
+    from wag_plan.evaluation.runner import EvaluateOptions, build_agent
+
+    protocol = ProtocolConfig(episodes_per_seed=3)
+    bundle = load_bundle(checkpoint / "episodes.npz")
+    agent, _, _ = build_agent(EvaluateOptions(seeds=(0,), checkpoint=checkpoint, protocol=protocol), bundle)
+    episodes = build_episodes(bundle, 0, 3, protocol.goal_offset)
+    recorded = recorded_relative_actions(bundle, episodes, protocol.steps_per_plan)
+    ranking = CandidateRanking(episodes, bundle.render_size, k=3, std=0.3, with_target=bundle.with_target)
+    probe = ExploitationProbe(_RecordedActionsAgent(agent, recorded), recorded, ranking)
+    outcome = run_seed(episodes, probe, protocol, bundle.render_size, bundle.with_target, 0)
+    assert probe.costs.plan and probe.costs.plan.keys() == probe.costs.recorded.keys() == ranking.rows.keys()
+    for index, cost in probe.costs.plan.items():
+        assert cost == pytest.approx(probe.costs.recorded[index], abs=1e-6)
+        assert cost != pytest.approx(probe.costs.zero[index], abs=1e-6)
+        # state cost = pos / 20 px + angle / (pi / 9); the recorded actions end within 2 px and 0.02 rad
+        assert ranking.rows[index]["true_cost_plan"] < 0.2
+        assert ranking.rows[index]["true_cost_best"] <= ranking.rows[index]["true_cost_plan"]
+    assert all(trace.success_step is not None for trace in outcome.traces)  # executed, they solve every episode
 
 
 def test_within_budget_reaches_the_cost_and_the_results(checkpoint, tmp_path):
