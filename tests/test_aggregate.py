@@ -97,6 +97,28 @@ def test_each_round_plans_on_seeds_of_its_own() -> None:
         AggregateConfig(rounds=0)
 
 
+def test_the_closed_loop_planner_flags_reach_the_record_and_evaluate_stages() -> None:
+    cfg = AggregateConfig(rounds=1, planner="icem-policy", iterations=20, proposal_weight=3.0, execute_blocks=1,
+                          cost_over="min", within_budget=True)
+    stages = {stage.name: stage.argv for stage in aggregate_stages(cfg, Path("ckpt"), Path("data"), Path("out"))}
+    for name in ("record-r1", "evaluate"):
+        argv = stages[name]
+        assert argv[argv.index("--planner") + 1] == "icem-policy"
+        for flag, value in (("--iterations", "20"), ("--proposal-weight", "3.0"), ("--execute-blocks", "1"),
+                            ("--cost-over", "min")):
+            assert argv[argv.index(flag) + 1] == value
+        assert "--within-budget" in argv
+    # Left out, evaluate's defaults (the published protocol) hold: no flag is passed.
+    plain = aggregate_stages(AggregateConfig(rounds=1), Path("ckpt"), Path("data"), Path("out"))
+    assert not {"--proposal-weight", "--execute-blocks", "--cost-over", "--within-budget"} & set(plain[1].argv)
+    with pytest.raises(ValueError, match="--execute-blocks 0"):
+        AggregateConfig(execute_blocks=0)
+    with pytest.raises(ValueError, match="--cost-over"):
+        AggregateConfig(cost_over="mean")
+    with pytest.raises(ValueError, match="--proposal-weight"):
+        AggregateConfig(proposal_weight=-1.0)
+
+
 def test_a_checkpoint_without_a_predictor_or_data_is_refused(trained_checkpoint: tuple[Path, Path], tmp_path: Path,
                                                              capsys: pytest.CaptureFixture) -> None:
     data, ckpt = trained_checkpoint

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.atomic_io import copy_file_atomic, load_torch_checked, write_json_atomic
-from wag_plan.evaluation.config import PLANNER_NAMES
+from wag_plan.evaluation.config import COST_OVER, PLANNER_NAMES
 from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.model.checkpoint import PREDICTOR_KIND
 from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
@@ -66,6 +66,13 @@ class AggregateConfig:
     # None keeps the protocol's CEM budget (300 / 30 / 30); smaller values are for quick tests.
     samples: int | None = None
     iterations: int | None = None
+    # The planner's closed-loop settings, as `wag-plan evaluate` takes them; None keeps evaluate's
+    # default (the published protocol). They apply to the record stages and the final evaluation
+    # alike, so the rounds train on the episodes of the planner that is then measured.
+    proposal_weight: float | None = None
+    execute_blocks: int | None = None
+    cost_over: str | None = None
+    within_budget: bool = False
     batch_size: int = 256
     device: str = "auto"
     threads: int | None = None
@@ -75,8 +82,13 @@ class AggregateConfig:
                   "--episodes-per-seed": self.episodes_per_seed, "--extra-repeat": self.extra_repeat,
                   "--epochs-per-round": self.epochs_per_round, "--batch-size": self.batch_size,
                   "--samples": 1 if self.samples is None else self.samples,
-                  "--iterations": 1 if self.iterations is None else self.iterations}
+                  "--iterations": 1 if self.iterations is None else self.iterations,
+                  "--execute-blocks": 1 if self.execute_blocks is None else self.execute_blocks}
         require_counts(counts)
+        if self.proposal_weight is not None and self.proposal_weight < 0:
+            raise ValueError(f"--proposal-weight must be >= 0, got {self.proposal_weight}")
+        if self.cost_over is not None and self.cost_over not in COST_OVER:
+            raise ValueError(f"--cost-over must be one of {COST_OVER}, got {self.cost_over!r}")
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
         if len(set(self.prior_recordings)) != len(self.prior_recordings):
@@ -97,14 +109,16 @@ def _common(cfg: AggregateConfig) -> list[str]:
     return ["--device", cfg.device, *(["--threads", str(cfg.threads)] if cfg.threads is not None else [])]
 
 
-def _budget(cfg: AggregateConfig) -> list[str]:
-    """The planner's budget flags, when not the protocol's."""
+def _planner_flags(cfg: AggregateConfig) -> list[str]:
+    """The planner's budget and closed-loop flags, where they are not the protocol's."""
     out: list[str] = []
     if cfg.samples is not None:
         out += ["--samples", str(cfg.samples), "--elites", str(max(1, cfg.samples // 10))]
-    if cfg.iterations is not None:
-        out += ["--iterations", str(cfg.iterations)]
-    return out
+    for flag, value in (("--iterations", cfg.iterations), ("--proposal-weight", cfg.proposal_weight),
+                        ("--execute-blocks", cfg.execute_blocks), ("--cost-over", cfg.cost_over)):
+        if value is not None:
+            out += [flag, str(value)]
+    return out + (["--within-budget"] if cfg.within_budget else [])
 
 
 def round_checkpoint(out: Path, k: int, start: Path) -> Path:
@@ -128,7 +142,7 @@ def aggregate_stages(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Pa
                                    "--checkpoint", str(round_checkpoint(out, k, checkpoint)),
                                    "--episodes-file", str(episodes), "--episodes", str(cfg.episodes_per_seed),
                                    "--planner", cfg.planner, "--record", str(rec), "--out", str(out / f"eval_r{k}"),
-                                   "--no-progress", *_budget(cfg), *_common(cfg)],
+                                   "--no-progress", *_planner_flags(cfg), *_common(cfg)],
                   outputs=(rec, out / f"eval_r{k}")),
             Stage(f"encode-r{k}", ["encode", "--data", str(rec), "--checkpoint", str(encoder), *_common(cfg)]),
             Stage(f"train-r{k}", ["train", "--data", str(data), "--predictor", "wag", "--out", str(run),
@@ -145,7 +159,7 @@ def aggregate_stages(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Pa
     final = out / f"ckpt_r{cfg.rounds}"
     stages.append(Stage("evaluate", ["evaluate", "--seeds", *map(str, cfg.eval_seeds), "--checkpoint", str(final),
                                      "--planner", cfg.planner, "--out", str(out / "eval"), "--no-progress",
-                                     *_budget(cfg), *_common(cfg)], outputs=(out / "eval",)))
+                                     *_planner_flags(cfg), *_common(cfg)], outputs=(out / "eval",)))
     return stages
 
 
@@ -277,6 +291,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "encoder), trained on in every round: to go on from a finished run's last checkpoint")
     p.add_argument("--samples", type=int, default=None, help="CEM samples (default: the protocol's 300)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default: the protocol's 30)")
+    p.add_argument("--proposal-weight", type=float, default=None,
+                   help="the proposal planners' trust region (as wag-plan evaluate; default: evaluate's)")
+    p.add_argument("--execute-blocks", type=int, default=None,
+                   help="blocks of each plan executed before replanning (as wag-plan evaluate; default: all 5)")
+    p.add_argument("--cost-over", choices=COST_OVER, default=None,
+                   help="score a candidate at its last or its best predicted step (as wag-plan evaluate)")
+    p.add_argument("--within-budget", action="store_true",
+                   help="score only the blocks inside the episode's remaining steps (as wag-plan evaluate)")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--device", choices=DEVICES, default=d.device)
     p.add_argument("--threads", type=int, default=None)
@@ -291,7 +313,9 @@ def _main(args: argparse.Namespace) -> int:
                               lr_predictor=args.lr_predictor, lr_proprio=args.lr_proprio, lr_action=args.lr_action,
                               lr_final=args.lr_final, eval_seeds=tuple(args.eval_seeds),
                               prior_recordings=tuple(str(p) for p in args.prior_recordings), samples=args.samples,
-                              iterations=args.iterations, batch_size=args.batch_size, device=args.device,
+                              iterations=args.iterations, proposal_weight=args.proposal_weight,
+                              execute_blocks=args.execute_blocks, cost_over=args.cost_over,
+                              within_budget=args.within_budget, batch_size=args.batch_size, device=args.device,
                               threads=args.threads)
         summary = run(cfg, args.checkpoint, args.data, args.out, ["wag-plan", *sys.argv[1:]])
     except (ValueError, FileNotFoundError, StageSettingsChanged) as err:
