@@ -116,6 +116,20 @@ def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tm
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--out", str(tmp_path / "latent"),
                  *FAST]) == 0
     assert "space" not in json.loads((tmp_path / "latent" / "results.json").read_text())["cost"]
+    # check-exploitation scores with the same pose cost, the true final frames of its ranking too
+    # (through the encoder readout): its costs are the pose cost's, in state-cost units.
+    exploit = tmp_path / "exploit.json"
+    assert main(["check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3", "--cost",
+                 "pose", "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "4",
+                 "--json", str(exploit)]) == 0
+    checked = json.loads(exploit.read_text())
+    assert checked["cost"]["space"] == "pose" and checked["records"]
+    assert all(np.isfinite(row["encoder_spearman"]) for row in checked["records"])
+    latent = tmp_path / "exploit_latent.json"
+    assert main(["check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3",
+                 "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "0",
+                 "--json", str(latent)]) == 0
+    assert json.loads(latent.read_text())["mean_cost"] != checked["mean_cost"]  # another cost was read
     capsys.readouterr()
     # A readout fitted on another predictor's rollouts, or none at all, is refused with what to do.
     other = tmp_path / "other"
