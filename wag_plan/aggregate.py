@@ -13,11 +13,11 @@ round here trains the predictor on what the planner actually does:
               rec_r1 .. rec_rK`, `--extra-repeat`), best.pt still chosen on the expert val split;
   assemble-rK OUT/ckpt_rK: the starting checkpoint with that best.pt as its predictor;
 
-then `evaluate` runs the published protocol on the last round's checkpoint. To go on from a
-finished run, start another --out from its last checkpoint with ``--prior-recordings`` naming its
-recorded sets (and ``--first-seed`` past its problems): every round then also trains on those.
-The record stage's
-success rate is each round's model measured on fresh train-split problems: the trend over the
+then `evaluate` runs the same planner, with the same flags (by default the published protocol),
+on the last round's checkpoint. To go on from a finished run, start another --out from its last
+checkpoint with ``--prior-recordings`` naming its recorded sets (and ``--first-seed`` past its
+problems): every round then also trains on those. The record stage's success rate is each round's
+model measured on fresh train-split problems: the trend over the
 rounds, free. Every stage is an ordinary `wag-plan` command (`OUT/stages.json` holds their
 command lines); rerunning the same command resumes, as `wag-plan reproduce` does.
 """
