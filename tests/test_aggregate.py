@@ -110,7 +110,11 @@ def test_the_closed_loop_planner_flags_reach_the_record_and_evaluate_stages() ->
         assert "--within-budget" in argv
     # Left out, evaluate's defaults (the published protocol) hold: no flag is passed.
     plain = aggregate_stages(AggregateConfig(rounds=1), Path("ckpt"), Path("data"), Path("out"))
-    assert not {"--proposal-weight", "--execute-blocks", "--cost-over", "--within-budget"} & set(plain[1].argv)
+    assert not {"--proposal-weight", "--execute-blocks", "--cost-over", "--within-budget",
+                "--record-past-success"} & set(plain[1].argv)
+    past = {stage.name: stage.argv for stage in aggregate_stages(AggregateConfig(rounds=1, record_past_success=True),
+                                                                 Path("ckpt"), Path("data"), Path("out"))}
+    assert "--record-past-success" in past["record-r1"] and "--record-past-success" not in past["evaluate"]
     with pytest.raises(ValueError, match="--execute-blocks 0"):
         AggregateConfig(execute_blocks=0)
     with pytest.raises(ValueError, match="--cost-over"):

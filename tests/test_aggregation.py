@@ -252,6 +252,18 @@ def test_evaluate_record_then_fine_tune_on_it(tmp_path: Path, capsys: pytest.Cap
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--out", str(out), "--record",
                  str(tmp_path / "rec2"), *FAST]) == 2
     assert "run without --record" in capsys.readouterr().err
+    # Past success, every recorded episode holds the whole budget; without --record the flag is refused.
+    past, past_out = tmp_path / "rec_past", tmp_path / "res_past"
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--out", str(past_out), "--record", str(past),
+                 "--record-past-success", *FAST]) == 0
+    past_results = json.loads((past_out / "results.json").read_text())
+    assert past_results["runs_past_success"] is True
+    assert all(r["steps"] == past_results["protocol"]["budget_steps"] for r in past_results["records"])
+    assert [r["success_step"] for r in past_results["records"]] == [r["success_step"] for r in results["records"][:6]]
+    past_meta = json.loads((past / "meta.json").read_text())
+    assert sum(past_meta["splits"][k]["steps"] for k in ("train", "val")) == 6 * (50 + 1)
+    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--record-past-success", *FAST]) == 2
+    assert "give --record DIR" in capsys.readouterr().err
 
     assert main(["encode", "--data", str(data), "--checkpoint", str(ckpt / "encoder.pt"), "--device", "cpu"]) == 0
     assert main(["encode", "--data", str(rec), "--checkpoint", str(ckpt / "encoder.pt"), "--device", "cpu"]) == 0

@@ -244,6 +244,12 @@ def test_exploitation_probe_scores_the_chosen_plan_and_executes_it_in_the_rankin
         assert ranking.rows[index]["true_cost_plan"] < 0.2
         assert ranking.rows[index]["true_cost_best"] <= ranking.rows[index]["true_cost_plan"]
     assert all(trace.success_step is not None for trace in outcome.traces)  # executed, they solve every episode
+    # Run past success (for a recording), every episode acts its whole budget and succeeds at the same step.
+    past = run_seed(episodes, _RecordedActionsAgent(agent, recorded), protocol, bundle.render_size,
+                    bundle.with_target, 0, run_past_success=True)
+    assert [tr.success_step for tr in past.traces] == [tr.success_step for tr in outcome.traces]
+    assert all(len(tr.actions) == protocol.budget_steps for tr in past.traces)
+    assert all(len(tr.actions) == tr.success_step for tr in outcome.traces)
 
 
 def test_within_budget_reaches_the_cost_and_the_results(checkpoint, tmp_path):

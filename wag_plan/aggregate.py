@@ -73,6 +73,9 @@ class AggregateConfig:
     execute_blocks: int | None = None
     cost_over: str | None = None
     within_budget: bool = False
+    # The record stages plan on past each success to the step budget (`evaluate --record-past-success`),
+    # so that a planner that succeeds early still yields windows; the final evaluation stops at success.
+    record_past_success: bool = False
     batch_size: int = 256
     device: str = "auto"
     threads: int | None = None
@@ -142,7 +145,8 @@ def aggregate_stages(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Pa
                                    "--checkpoint", str(round_checkpoint(out, k, checkpoint)),
                                    "--episodes-file", str(episodes), "--episodes", str(cfg.episodes_per_seed),
                                    "--planner", cfg.planner, "--record", str(rec), "--out", str(out / f"eval_r{k}"),
-                                   "--no-progress", *_planner_flags(cfg), *_common(cfg)],
+                                   "--no-progress", *_planner_flags(cfg),
+                                   *(["--record-past-success"] if cfg.record_past_success else []), *_common(cfg)],
                   outputs=(rec, out / f"eval_r{k}")),
             Stage(f"encode-r{k}", ["encode", "--data", str(rec), "--checkpoint", str(encoder), *_common(cfg)]),
             Stage(f"train-r{k}", ["train", "--data", str(data), "--predictor", "wag", "--out", str(run),
@@ -299,6 +303,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="score a candidate at its last or its best predicted step (as wag-plan evaluate)")
     p.add_argument("--within-budget", action="store_true",
                    help="score only the blocks inside the episode's remaining steps (as wag-plan evaluate)")
+    p.add_argument("--record-past-success", action="store_true",
+                   help="the record stages plan on to the step budget after each success (evaluate "
+                        "--record-past-success), so a planner that succeeds early still yields training windows")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--device", choices=DEVICES, default=d.device)
     p.add_argument("--threads", type=int, default=None)
@@ -315,7 +322,8 @@ def _main(args: argparse.Namespace) -> int:
                               prior_recordings=tuple(str(p) for p in args.prior_recordings), samples=args.samples,
                               iterations=args.iterations, proposal_weight=args.proposal_weight,
                               execute_blocks=args.execute_blocks, cost_over=args.cost_over,
-                              within_budget=args.within_budget, batch_size=args.batch_size, device=args.device,
+                              within_budget=args.within_budget, record_past_success=args.record_past_success,
+                              batch_size=args.batch_size, device=args.device,
                               threads=args.threads)
         summary = run(cfg, args.checkpoint, args.data, args.out, ["wag-plan", *sys.argv[1:]])
     except (ValueError, FileNotFoundError, StageSettingsChanged) as err:

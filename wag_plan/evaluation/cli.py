@@ -89,6 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, default=None,
                    help="replay every executed episode into a dataset in this directory (one in ten to its val "
                         "split), to train the world model on what the planner does: `wag-plan train --extra-data`")
+    p.add_argument("--record-past-success", action="store_true",
+                   help="with --record: plan and act on to the step budget after an episode's success, so that "
+                        "short successful episodes also yield training windows (success still counts at its first "
+                        "step; the final errors become the last step's)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
                    help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
@@ -126,7 +130,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     opts = EvaluateOptions(
         seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,
         model=args.model, planner=args.planner, out=args.out, video=args.video,
-        video_episodes=args.video_episodes, record=args.record,
+        video_episodes=args.video_episodes, record=args.record, record_past_success=args.record_past_success,
         protocol=ProtocolConfig(episodes_per_seed=args.episodes, execute_blocks=args.execute_blocks),
         planner_config=_budget(args),
         cost=LatentCostConfig(slot_weight=args.slot_weight, proprio_weight=args.proprio_weight,

@@ -186,8 +186,12 @@ def build_request(traces: Sequence[EpisodeTrace], ids: Sequence[int], t: int, pr
 
 def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolConfig, render_size: int,
              with_target: bool = True, seed: int = 0,
-             on_step: Callable[[int, int], None] | None = None) -> SeedOutcome:
-    """Evaluate ``episodes`` with ``agent``. ``on_step(steps_done, successes)`` reports progress."""
+             on_step: Callable[[int, int], None] | None = None, run_past_success: bool = False) -> SeedOutcome:
+    """Evaluate ``episodes`` with ``agent``. ``on_step(steps_done, successes)`` reports progress.
+
+    An episode stops at its success (the protocol's). ``run_past_success`` plans and acts on to the
+    step budget instead, so that its recording (``evaluate --record``) holds the whole budget; the
+    success still counts at its first step, and the final errors become those of the last step."""
     t0 = time.perf_counter()
     n = len(episodes)
     envs = [GuardedEnv(render_size, with_target) for _ in range(n)]
@@ -207,7 +211,7 @@ def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolCo
     plans_per_call: list[int] = []
     t = 0
     for plan_index in range(protocol.n_plans):
-        active = [i for i in range(n) if traces[i].success_step is None]
+        active = [i for i in range(n) if run_past_success or traces[i].success_step is None]
         if not active:
             break
         left = protocol.budget_steps - t
@@ -232,7 +236,7 @@ def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolCo
         for k in range(n_exec):
             for row, i in enumerate(active):
                 tr = traces[i]
-                if tr.success_step is not None:
+                if tr.success_step is not None and not run_past_success:
                     continue
                 obs, info = envs[i].step(actions[row, k])
                 tr.pixels.append(obs["pixels"])
@@ -241,7 +245,7 @@ def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolCo
                 tr.actions.append(actions[row, k].astype(np.float32))
                 tr.pos_error, tr.angle_error = info["pos_error"], info["angle_error"]
                 tr.min_pos_error = min(tr.min_pos_error, tr.pos_error)
-                if info["is_success"]:
+                if info["is_success"] and tr.success_step is None:
                     tr.success_step = t + k + 1
             if on_step is not None:
                 on_step(t + k + 1, sum(tr.success_step is not None for tr in traces))

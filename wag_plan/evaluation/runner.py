@@ -57,6 +57,9 @@ class EvaluateOptions:
     video_episodes: int = 4
     # Replay the executed episodes into a dataset here (`wag-plan train --extra-data`).
     record: Path | None = None
+    # With ``record``: plan and act on to the step budget after an episode's success, so that short
+    # successful episodes also yield training windows (success still counts at its first step).
+    record_past_success: bool = False
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     planner_config: PlannerConfig | None = None
     cost: LatentCostConfig = field(default_factory=LatentCostConfig)
@@ -78,6 +81,9 @@ class EvaluateOptions:
             raise ValueError(f"unknown model {self.model!r}; choose one of {', '.join(MODEL_NAMES)}")
         if not self.seeds:
             raise ValueError("give at least one seed")
+        if self.record_past_success and self.record is None:
+            raise ValueError("--record-past-success runs episodes past their success only to record the whole "
+                             "budget; give --record DIR as well")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds repeat: {self.seeds}")
         if self.ensemble and (self.model in SIMULATOR_MODELS or self.planner in MODEL_FREE_PLANNERS):
@@ -307,6 +313,8 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
               "episodes_file": str(bundle_path), "protocol": dataclasses.asdict(protocol),
               "history_padding": HISTORY_PADDING, "goal_replay": GOAL_REPLAY,
               "success": "pos_error (agent + block xy, L2) < 20 px and angle_error < pi/9 at ANY step 0..budget"}
+    if opts.record_past_success:  # other final errors, so another result (absent: older fingerprints hold)
+        header["runs_past_success"] = True
     fingerprint = {k: v for k, v in header.items() if k not in ("device", "checkpoint", "episodes_file")}
     fingerprint["files"] = {**digests, BUNDLE_FILE: file_digest(bundle_path)}
     out = Path(opts.out) if opts.out is not None else opts.default_out()
@@ -339,7 +347,8 @@ def _evaluate(opts: EvaluateOptions, bundle: EpisodeBundle, bundle_path: Path, a
                     bar.set_postfix(success=f"{successes}/{len(episodes)}", refresh=False)
                     bar.refresh()
 
-                outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step)
+                outcome = run_seed(episodes, agent, protocol, bundle.render_size, bundle.with_target, seed, on_step,
+                                   run_past_success=opts.record_past_success)
             result = seed_summary(seed, outcome)
             if opts.record is not None:
                 _save_executed(opts.record, seed, outcome)
