@@ -259,7 +259,8 @@ def test_evaluate_record_then_fine_tune_on_it(tmp_path: Path, capsys: pytest.Cap
     past_results = json.loads((past_out / "results.json").read_text())
     assert past_results["runs_past_success"] is True
     assert all(r["steps"] == past_results["protocol"]["budget_steps"] for r in past_results["records"])
-    assert [r["success_step"] for r in past_results["records"]] == [r["success_step"] for r in results["records"][:6]]
+    seed_0 = [r["success_step"] for r in results["records"] if r["seed"] == 0]
+    assert [r["success_step"] for r in past_results["records"]] == seed_0
     past_meta = json.loads((past / "meta.json").read_text())
     assert sum(past_meta["splits"][k]["steps"] for k in ("train", "val")) == 6 * (50 + 1)
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--record-past-success", *FAST]) == 2

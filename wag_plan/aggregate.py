@@ -17,9 +17,9 @@ then `evaluate` runs the same planner, with the same flags (by default the publi
 on the last round's checkpoint. To go on from a finished run, start another --out from its last
 checkpoint with ``--prior-recordings`` naming its recorded sets (and ``--first-seed`` past its
 problems): every round then also trains on those. The record stage's success rate is each round's
-model measured on fresh train-split problems: the trend over the
-rounds, free. Every stage is an ordinary `wag-plan` command (`OUT/stages.json` holds their
-command lines); rerunning the same command resumes, as `wag-plan reproduce` does.
+model measured on fresh train-split problems: the trend over the rounds, free. Every stage is an
+ordinary `wag-plan` command (`OUT/stages.json` holds their command lines); rerunning the same
+command resumes, as `wag-plan reproduce` does.
 """
 
 from __future__ import annotations
