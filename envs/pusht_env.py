@@ -17,6 +17,13 @@ from envs.render import PushTRenderer
 ACTION_MODES = ("relative", "absolute")
 OBS_TYPES = ("state", "pixels", "dict")
 RELATIVE_ACTION_SCALE = 100.0
+# The declared action spaces' bounds; step() clips every action into them (see the class docstring).
+RELATIVE_ACTION_LOW, RELATIVE_ACTION_HIGH = -1.0, 1.0
+ABSOLUTE_ACTION_LOW, ABSOLUTE_ACTION_HIGH = 0.0, float(WORLD_SIZE)
+# Largest magnitude reset/set_state accept for any state value (px, rad, px/s): far beyond any state
+# the physics reaches from the arena (the agent moves at most ~100 px a step), and small enough
+# that the float32 observation stays finite and the physics cannot overflow.
+MAX_STATE_MAGNITUDE = 1e9
 RENDER_SIZES = (64, 96, 224)  # the sizes the project uses; any size >= 8 works
 
 
@@ -37,14 +44,31 @@ class PushTEnv(gym.Env):
     ``Box(-1, 1, (2,), float32)``; the PD target is ``agent position + 100 *
     action``, computed once per step. ``action_mode="absolute"`` (the gym-pusht /
     Diffusion Policy convention): ``Box(0, 512, (2,), float32)``, the target
-    position in px. Actions are not clipped to the box. An action that is not
-    finite or not of shape (2,) raises ``ValueError`` and leaves the state
-    untouched.
+    position in px.
+
+    Actions outside the box are **clipped** into it, per component (float64, so
+    an action inside the box is executed exactly as given and the gym-pusht
+    replay stays bit for bit): ``step([600, 256])`` in relative mode executes
+    ``[1, 1]``. Every step's ``info`` says what was done: ``action_clipped``
+    (bool: some component was outside the box) and ``action_executed`` ((2,)
+    float64: the action after clipping, in the action mode's units). An action
+    that is not finite or not of shape (2,) raises ``ValueError`` and leaves the
+    state untouched.
+
+    ``step_target(xy)`` bypasses the box: one step towards the absolute PD
+    target ``xy`` (px) exactly as given, in either mode. It replays recorded
+    targets as they were executed: gym-pusht never clips, so its recordings
+    (tests/golden) hold targets outside ``Box(0, 512)``, and so do our
+    collector's (its expert follows the agent out through the walls). Agents
+    should call ``step``.
 
     ## Observation Space
     ``obs_type="state"``: float32 (7,) agent x, y, block x, y, block angle in
     [0, 2 pi], agent vx, vy (px, rad, px/s). Positions and velocities are
-    unbounded: the agent walks through walls and actions are not clipped.
+    unbounded (the agent walks through walls, even with clipped actions) but
+    always finite: reset and ``set_state`` refuse values beyond
+    ``MAX_STATE_MAGNITUDE`` (1e9), and a step that would leave the state
+    non-finite raises instead. A body outside the frame is simply not drawn.
     ``"pixels"``: uint8 (render_size, render_size, 3) RGB. ``"dict"`` (default):
     ``{"pixels", "proprio", "state"}`` where proprio is float32 (4,) agent x, y,
     vx, vy.
@@ -122,7 +146,13 @@ class PushTEnv(gym.Env):
     goal, of the block to the goal zone pose with the agent ignored),
     ``is_success``, ``coverage``, ``n_contacts`` (agent-block contact points
     over the step's substeps), ``block_pose`` (x, y, angle mod 2 pi),
-    ``agent_pos`` and ``goal_zone_pose``.
+    ``agent_pos`` and ``goal_zone_pose``; after a step also ``action_clipped``
+    and ``action_executed`` (Action Space above).
+
+    A step either completes or raises and leaves the env as it was: bad actions
+    are refused before anything moves, and should the physics or the renderer
+    fail (a non-finite result), every body is restored exactly (``get_state()``
+    unchanged) before the error propagates.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -143,11 +173,14 @@ class PushTEnv(gym.Env):
         self.renderer = PushTRenderer(self.render_size, with_target=self.with_target)
 
         if action_mode == "relative":
-            self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+            low, high = RELATIVE_ACTION_LOW, RELATIVE_ACTION_HIGH
         else:
-            self.action_space = spaces.Box(0.0, float(WORLD_SIZE), (2,), dtype=np.float32)
-        # Positions and velocities stay unbounded on purpose: the kinematic agent passes
-        # through walls, actions are not clipped and reset accepts any start state.
+            low, high = ABSOLUTE_ACTION_LOW, ABSOLUTE_ACTION_HIGH
+        self.action_space = spaces.Box(low, high, (2,), dtype=np.float32)
+        # step() clips in float64 against these exact bounds (the float32 box's are the same numbers).
+        self._action_low, self._action_high = float(low), float(high)
+        # Positions and velocities stay unbounded on purpose: the kinematic agent passes through
+        # walls, so even clipped relative actions walk it arbitrarily far from the arena.
         inf = np.inf
         state_low = np.array([-inf, -inf, -inf, -inf, 0.0, -inf, -inf], dtype=np.float32)
         state_high = np.array([inf, inf, inf, inf, 2 * np.pi, inf, inf], dtype=np.float32)
@@ -183,13 +216,13 @@ class PushTEnv(gym.Env):
             raise ValueError("give either options['state'] or options['sim_state'], not both")
         # Validate everything before touching the world, so a bad option changes nothing.
         goal = options.get("goal_state")
-        goal = None if goal is None else self._checked_vector(goal, "options['goal_state']", (5, 7))
+        goal = None if goal is None else self._checked_state(goal, "options['goal_state']", (5, 7))
         sim_state = options.get("sim_state")
         if sim_state is not None:
-            sim_state = self._checked_vector(sim_state, "options['sim_state']", (SIM_STATE_DIM,))
+            sim_state = self._checked_state(sim_state, "options['sim_state']", (SIM_STATE_DIM,))
         state = options.get("state")
         if state is not None:
-            state = self._checked_vector(state, "options['state']", (5, 7))
+            state = self._checked_state(state, "options['state']", (5, 7))
         elif sim_state is None:
             rng = self.np_random
             # The reference's draws, in its order: agent x, y, block x, y, angle.
@@ -208,21 +241,55 @@ class PushTEnv(gym.Env):
         return self._observation(obs_state), info
 
     def step(self, action: np.ndarray):
+        """One env step with ``action`` (2,), clipped into the action space (class docstring).
+
+        Returns (observation, reward, terminated, truncated=False, info); ``info["action_clipped"]``
+        and ``info["action_executed"]`` (2,) float64 say what was executed.
+        """
         ax, ay = self._checked_action(action)
+        # Clip with Python floats: an in-space action passes through unchanged, bit for bit.
+        low, high = self._action_low, self._action_high
+        ex, ey = min(max(ax, low), high), min(max(ay, low), high)
         if self.action_mode == "relative":
             px, py = self.world.agent.position
-            target = (px + RELATIVE_ACTION_SCALE * ax, py + RELATIVE_ACTION_SCALE * ay)
+            target = (px + RELATIVE_ACTION_SCALE * ex, py + RELATIVE_ACTION_SCALE * ey)
         else:
-            target = (ax, ay)
-        self.world.step_to_target(*target)
-        state = self.world.observation_state()
-        info = self._info(state)
+            target = (ex, ey)
+        return self._advance(target, (ex, ey), clipped=(ex, ey) != (ax, ay))
+
+    def step_target(self, target: np.ndarray):
+        """One env step towards the absolute PD target ``target`` (2,) px exactly as given, inside
+        ``Box(0, 512)`` or not, in either action mode: for replaying recorded targets as they were
+        executed (gym-pusht never clips); agents call :meth:`step`. Not finite or not (2,):
+        ``ValueError``, state untouched. Returns what :meth:`step` returns (``action_executed`` =
+        the target, ``action_clipped`` False)."""
+        tx, ty = self._checked_action(target, "target")
+        return self._advance((tx, ty), (tx, ty), clipped=False)
+
+    def _advance(self, target: tuple[float, float], executed: tuple[float, float], clipped: bool):
+        """Step the physics to the PD ``target`` (px) and build the step's return value; on any
+        failure restore every body (and ``n_contacts``) before re-raising."""
+        before, contacts = self.world.get_sim_state(), self.world.n_contacts
+        try:
+            self.world.step_to_target(*target)
+            state = self.world.observation_state()
+            if not np.isfinite(state.astype(np.float32)).all():
+                raise ValueError(f"the step towards PD target {list(target)} would leave the state non-finite "
+                                 f"({state.tolist()}); the state is too far out for the physics: reset the env")
+            observation = self._observation(state)
+            info = self._info(state)
+        except BaseException:
+            self.world.set_sim_state(before)
+            self.world.n_contacts = contacts
+            raise
+        info["action_clipped"] = clipped
+        info["action_executed"] = np.array(executed, dtype=np.float64)
         terminated = info["is_success"]
         if self.goal_state is None:
             reward = min(1.0, max(0.0, info["coverage"] / COVERAGE_SUCCESS))
         else:
             reward = float(terminated)
-        return self._observation(state), reward, terminated, False, info
+        return observation, reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -241,7 +308,7 @@ class PushTEnv(gym.Env):
         Keeps the goal state and the current world (and so its cached contacts);
         see "Two ways to place the world" in the class docstring.
         """
-        self.world.set_sim_state(self._checked_vector(sim_state, "sim_state", (SIM_STATE_DIM,)))
+        self.world.set_sim_state(self._checked_state(sim_state, "sim_state", (SIM_STATE_DIM,)))
 
     def render_state(self, state: np.ndarray) -> np.ndarray:
         """Frame (render_size, render_size, 3) uint8 of any state (>= 5 values: agent x, y,
@@ -259,17 +326,27 @@ class PushTEnv(gym.Env):
 
     # --- internals --------------------------------------------------------------------
     @staticmethod
-    def _checked_action(action: Any) -> tuple[float, float]:
+    def _checked_action(action: Any, name: str = "action") -> tuple[float, float]:
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"action must be 2 numbers, got {action!r}") from err
+            raise ValueError(f"{name} must be 2 numbers, got {action!r}") from err
         if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got shape {a.shape}")
+            raise ValueError(f"{name} must have shape (2,), got shape {a.shape}")
         ax, ay = float(a[0]), float(a[1])
         if not (math.isfinite(ax) and math.isfinite(ay)):
-            raise ValueError(f"action must be finite, got {[ax, ay]}")
+            raise ValueError(f"{name} must be finite, got {[ax, ay]}")
         return ax, ay
+
+    @classmethod
+    def _checked_state(cls, value: Any, name: str, sizes: tuple[int, ...]) -> np.ndarray:
+        """A start, goal or snapshot state: :meth:`_checked_vector`, and every value within
+        +-MAX_STATE_MAGNITUDE (so that its observation and its next steps stay finite)."""
+        v = cls._checked_vector(value, name, sizes)
+        if np.abs(v).max() > MAX_STATE_MAGNITUDE:
+            raise ValueError(f"{name} has values beyond +-{MAX_STATE_MAGNITUDE:g} (px, rad, px/s), got {v.tolist()}; "
+                             "no reachable PushT state is that far out")
+        return v
 
     @staticmethod
     def _checked_vector(value: Any, name: str, sizes: tuple[int, ...]) -> np.ndarray:

@@ -12,6 +12,11 @@ sub-pixel-precise polygons and then area-averaged down, which gives smooth
 edges at 64 px. Masks are drawn at the output size without anti-aliasing, from
 the same shapes in the same order, so a mask pixel names the object that covers
 the pixel centre.
+
+Any state draws: a body whose pose is not finite, or that lies wholly more than
+one frame width outside the frame, is left out (it would cover no pixel, and its
+fixed-point coordinates could overflow OpenCV's int32), so the physics can carry
+the agent or the block anywhere without the renderer raising.
 """
 
 from __future__ import annotations
@@ -111,13 +116,31 @@ class PushTRenderer:
                          cv2.LINE_AA, _SHIFT)
 
     @staticmethod
-    def _block_outlines(x: float, y: float, angle: float, scale: float) -> tuple[list[np.ndarray], ...]:
-        """Fixed-point world outlines of each box's stroke boundary and inner fill."""
+    def _near_canvas(x: float, y: float, canvas: int) -> bool:
+        """Whether the canvas pixel (x, y) is finite and within one canvas width of the canvas: a
+        body drawn near it may cover pixels (every body is smaller than a canvas)."""
+        return -canvas <= x <= 2 * canvas and -canvas <= y <= 2 * canvas  # False for nan too
+
+    def _agent_centre(self, x: float, y: float, scale: float, canvas: int) -> tuple[int, int] | None:
+        """The agent's fixed-point centre, or None when it is too far out (or not finite) to draw."""
+        if not self._near_canvas(x * scale, y * scale, canvas):
+            return None
+        return self._fixed_point(x, y, scale)
+
+    @classmethod
+    def _block_outlines(cls, x: float, y: float, angle: float, scale: float,
+                        canvas: int) -> tuple[list[np.ndarray], ...] | None:
+        """Fixed-point world outlines of each box's stroke boundary and inner fill, or None when
+        the block is too far out (or not finite) to draw."""
+        if not (math.isfinite(angle) and cls._near_canvas(x * scale, y * scale, canvas)):
+            return None
         c, s = math.cos(angle), math.sin(angle)
         # Rotate about the body origin, translate, scale to pixels: one affine map for all
         # 16 vertices at once (numpy call overhead dominates at this size).
         m = np.array([[c * scale, s * scale], [-s * scale, c * scale]])
         offset = np.array([x * scale - 0.5, y * scale - 0.5])
+        # The vertices lie within the block's extent (< 200 px, a fraction of any canvas) of its
+        # origin, which is within one canvas width of the canvas: far inside int32.
         px = np.round((_BOX_VERTICES @ m + offset) * _ONE).astype(np.int32)
         return [px[0:4], px[4:8]], [px[8:12], px[12:16]]
 
@@ -126,12 +149,14 @@ class PushTRenderer:
         """RGB frame (size, size, 3) uint8 of state (agent x, y, block x, y, angle, ...)."""
         ax, ay, bx, by, angle = (float(v) for v in state[:5])
         img = self._background.copy()
+        canvas = img.shape[0]
         # Reference draw order: agent before block (the block covers any overlap).
-        centre = self._fixed_point(ax, ay, self._scale)
-        cv2.circle(img, centre, self._agent_radius, AGENT_RGB, -1, cv2.LINE_AA, _SHIFT)
-        cv2.circle(img, centre, self._agent_inner_radius, AGENT_INNER_RGB, -1, cv2.LINE_AA, _SHIFT)
-        outer, inner = self._block_outlines(bx, by, angle, self._scale)
-        for box_outer, box_inner in zip(outer, inner):  # crossbar, then stem, as the reference
+        centre = self._agent_centre(ax, ay, self._scale, canvas)
+        if centre is not None:
+            cv2.circle(img, centre, self._agent_radius, AGENT_RGB, -1, cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, centre, self._agent_inner_radius, AGENT_INNER_RGB, -1, cv2.LINE_AA, _SHIFT)
+        outlines = self._block_outlines(bx, by, angle, self._scale, canvas)
+        for box_outer, box_inner in zip(*(outlines or ([], []))):  # crossbar, then stem, as the reference
             cv2.fillPoly(img, [box_outer], BLOCK_EDGE_RGB, cv2.LINE_AA, _SHIFT)
             cv2.fillPoly(img, [box_inner], BLOCK_FILL_RGB, cv2.LINE_AA, _SHIFT)
         if self.supersample > 1:
@@ -142,8 +167,10 @@ class PushTRenderer:
         """Object-id mask (size, size) uint8: 0 background, 1 goal zone, 2 block, 3 agent."""
         ax, ay, bx, by, angle = (float(v) for v in state[:5])
         m = self._mask_background.copy()
-        cv2.circle(m, self._fixed_point(ax, ay, self._mask_scale), self._mask_agent_radius, MASK_AGENT, -1,
-                   cv2.LINE_8, _SHIFT)
-        outer, _ = self._block_outlines(bx, by, angle, self._mask_scale)
-        cv2.fillPoly(m, outer, MASK_BLOCK, cv2.LINE_8, _SHIFT)
+        centre = self._agent_centre(ax, ay, self._mask_scale, self.size)
+        if centre is not None:
+            cv2.circle(m, centre, self._mask_agent_radius, MASK_AGENT, -1, cv2.LINE_8, _SHIFT)
+        outlines = self._block_outlines(bx, by, angle, self._mask_scale, self.size)
+        if outlines is not None:
+            cv2.fillPoly(m, outlines[0], MASK_BLOCK, cv2.LINE_8, _SHIFT)
         return m

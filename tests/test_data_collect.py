@@ -55,7 +55,7 @@ def test_collected_rows_are_consistent(reference: Path) -> None:
     env = PushTEnv(obs_type="state", action_mode="absolute")
     env.reset(options={"sim_state": sim[0]})
     for t in range(19):
-        env.step(np.asarray(train.action_abs[t], np.float64))
+        env.step_target(np.asarray(train.action_abs[t], np.float64))
     np.testing.assert_allclose(env.get_state()[:5], sim[19, :5], atol=1e-6)
     meta = ds.meta
     assert meta["policy"]["name"] == "push_expert" and meta["splits"]["val"] == {"episodes": 2, "steps": 40}

@@ -23,8 +23,8 @@ TWO_PI = 2 * math.pi
 
 
 # --- registration, spaces, check_env ---------------------------------------------------------
-# Positions and velocities are unbounded on purpose (the agent walks through walls and actions
-# are not clipped), so gymnasium's "infinite bound" warnings are expected and silenced here only.
+# Positions and velocities are unbounded on purpose (the agent walks through walls, even with
+# clipped actions), so gymnasium's "infinite bound" warnings are expected and silenced here only.
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is")
 # Box(0, 512) is the reference's absolute action space; gymnasium only recommends normalised ones.
 @pytest.mark.filterwarnings("ignore:.*we recommend using a symmetric and normalized space")
@@ -112,6 +112,56 @@ def test_bad_actions_raise_and_leave_state_untouched(bad, message):
         assert np.array_equal(env.get_state(), before)
 
 
+@pytest.mark.parametrize("mode, action, executed", [
+    ("relative", [600.0, 256.0], [1.0, 1.0]), ("relative", [1e9, -1e9], [1.0, -1.0]),
+    ("relative", [-1.5, 0.25], [-1.0, 0.25]), ("absolute", [-50.0, 700.0], [0.0, 512.0]),
+    ("absolute", [1e300, 100.0], [512.0, 100.0]),
+])
+def test_out_of_space_actions_are_clipped_and_reported(mode, action, executed):
+    env, twin = PushTEnv(obs_type="state", action_mode=mode), PushTEnv(obs_type="state", action_mode=mode)
+    for e in (env, twin):
+        e.reset(seed=3)
+    obs, _, _, _, info = env.step(np.array(action))
+    assert info["action_clipped"] is True
+    assert info["action_executed"].dtype == np.float64 and info["action_executed"].tolist() == executed
+    _, _, _, _, twin_info = twin.step(np.array(executed))  # exactly what the clipped step executed
+    assert twin_info["action_clipped"] is False
+    assert np.array_equal(env.get_state(), twin.get_state()) and np.isfinite(obs).all()
+
+
+@pytest.mark.parametrize("mode, action", [
+    ("relative", [1.0, -1.0]), ("relative", [0.3, -0.999999]), ("relative", [5e-324, -0.0]),
+    ("absolute", [0.0, 512.0]), ("absolute", [123.456789, 0.001]),
+])
+def test_in_space_actions_are_executed_exactly(mode, action):
+    # The box's faces included: the clip changes nothing inside (the golden replays rely on it).
+    env = PushTEnv(obs_type="state", action_mode=mode)
+    env.reset(seed=4)
+    before = env.get_state()
+    _, _, _, _, info = env.step(np.array(action))
+    assert info["action_clipped"] is False and info["action_executed"].tolist() == action
+    raw = PushTEnv(obs_type="state", action_mode=mode)
+    raw.reset(options={"sim_state": before})
+    target = np.array(action) if mode == "absolute" else before[:2] + 100.0 * np.array(action)
+    raw.world.step_to_target(*target)
+    assert np.array_equal(env.get_state(), raw.get_state())
+
+
+def test_step_target_executes_targets_as_given():
+    env = PushTEnv(obs_type="state", action_mode="relative")
+    env.reset(options={"state": [480.0, 256.0, 200.0, 200.0, 0.0]})
+    _, _, _, _, info = env.step_target(np.array([650.0, 256.0]))  # outside Box(0, 512), not clipped
+    assert info["action_clipped"] is False and info["action_executed"].tolist() == [650.0, 256.0]
+    for _ in range(60):
+        env.step_target([650.0, 256.0])
+    np.testing.assert_allclose(env.get_state()[:2], [650.0, 256.0], atol=1e-3)
+    before = env.get_state()
+    for bad in ([np.nan, 1.0], [1.0, 2.0, 3.0]):
+        with pytest.raises(ValueError, match="target must"):
+            env.step_target(bad)
+    assert np.array_equal(env.get_state(), before)
+
+
 def test_relative_action_scale_and_absolute_targets():
     env = PushTEnv(obs_type="state", action_mode="relative")
     env.reset(options={"state": [100.0, 100.0, 400.0, 400.0, 0.0]})
@@ -134,6 +184,54 @@ def test_reset_validation_changes_nothing():
         with pytest.raises(ValueError):
             env.reset(options=options)
         assert np.array_equal(env.get_state(), before)
+
+
+def test_reset_and_set_state_refuse_states_too_far_out():
+    env = PushTEnv(obs_type="state")
+    env.reset(seed=0)
+    before = env.get_state()
+    far = [2e9, 0.0, 256.0, 256.0, 0.0]
+    for call in (lambda: env.reset(options={"state": far}), lambda: env.reset(options={"goal_state": far}),
+                 lambda: env.reset(options={"sim_state": [*far, 0, 0, 0, 0, 1e10]}),
+                 lambda: env.set_state([*far, 0, 0, 0, 0, 0])):
+        with pytest.raises(ValueError, match="beyond"):
+            call()
+        assert np.array_equal(env.get_state(), before)
+    obs, _ = env.reset(options={"state": [1e9, -1e9, 256.0, 256.0, 0.0]})  # the limit itself is accepted
+    assert np.isfinite(obs).all()
+
+
+@pytest.mark.parametrize("obs_type", ["pixels", "state"])
+def test_a_failed_step_leaves_the_env_in_its_previous_state(monkeypatch, obs_type):
+    # No contact in these steps (the block is clear of the agent and the walls), so a step after the
+    # failed one must equal a twin's step bit for bit: nothing of the failed step remains.
+    env, twin = PushTEnv(obs_type=obs_type), PushTEnv(obs_type=obs_type)
+    for e in (env, twin):
+        e.reset(options={"state": [60.0, 440.0, 250.0, 200.0, 0.3]})
+        e.step(np.array([0.4, 0.2]))
+    before, contacts = env.get_state(), env.world.n_contacts
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("renderer broke")
+
+    failing = "_observation" if obs_type == "state" else "renderer.frame"
+    with monkeypatch.context() as m:
+        m.setattr(env.renderer if failing == "renderer.frame" else env, failing.split(".")[-1], broken)
+        with pytest.raises(RuntimeError, match="renderer broke"):
+            env.step(np.array([0.5, -0.5]))
+    assert np.array_equal(env.get_state(), before) and env.world.n_contacts == contacts
+    # A physics result that is not finite: refused, and the bodies put back.
+    with monkeypatch.context() as m:
+        def overflowing(tx: float, ty: float) -> None:
+            env.world.agent.position = (math.inf, 0.0)
+
+        m.setattr(env.world, "step_to_target", overflowing)
+        with pytest.raises(ValueError, match="non-finite"):
+            env.step(np.array([0.5, -0.5]))
+    assert np.array_equal(env.get_state(), before)
+    a = env.step(np.array([0.5, -0.5]))
+    b = twin.step(np.array([0.5, -0.5]))
+    assert np.array_equal(env.get_state(), twin.get_state()) and np.array_equal(np.asarray(a[0]), np.asarray(b[0]))
 
 
 def test_seven_dimensional_state_sets_agent_velocity_before_the_settling_step():
@@ -287,6 +385,41 @@ def test_mask_agrees_with_drawn_pixels(size):
         agentish = np.abs(frame - R.AGENT_INNER_RGB).max(axis=2) <= 3
         assert np.all(mask[agentish] == R.MASK_AGENT)
     assert min(checked.values()) >= 1, checked  # every object was checked somewhere
+
+
+@pytest.mark.parametrize("size", [64, 96])
+def test_renderer_leaves_out_bodies_far_away_or_not_finite(size):
+    r = PushTRenderer(size)
+    far = [1e6, 1e6, -1e6, 1e6, 0.0]  # both bodies far away: the static scene alone
+    empty, empty_mask = r.frame(np.array(far)), r.mask(np.array(far))
+    assert np.array_equal(empty, cv2.resize(r._background, (size, size), interpolation=cv2.INTER_AREA))
+    assert set(np.unique(empty_mask)) == {R.MASK_BACKGROUND, R.MASK_GOAL_ZONE}
+    visible = [150.0, 150.0, 320.0, 305.0, 0.5]
+    both, both_mask = r.frame(np.array(visible)), r.mask(np.array(visible))
+    block_only = np.array([*far[:2], *visible[2:]])
+    agent_only = np.array([*visible[:2], *far[2:]])
+    # Leaving one body out leaves the other as drawn with both (away from where they meet).
+    kernel = np.ones((5, 5), np.uint8)
+    for alone, other in ((block_only, R.MASK_AGENT), (agent_only, R.MASK_BLOCK)):
+        away = cv2.dilate((both_mask == other).astype(np.uint8), kernel) == 0
+        assert np.array_equal(r.frame(alone)[away], both[away]) and not np.array_equal(r.frame(alone), empty)
+    for agent, block in (([3e10, -3e10], [1e300, 5.0, np.inf]), ([np.nan, np.inf], [-np.inf, np.nan, np.nan]),
+                         ([-1e9, 1e12], [1e15, -1e15, 1e300])):
+        state = np.array([*agent, *block])
+        assert np.array_equal(r.frame(state), empty) and np.array_equal(r.mask(state), empty_mask)
+        for alone, mixed in ((block_only, [*agent, *visible[2:]]), (agent_only, [*visible[:2], *block])):
+            assert np.array_equal(r.frame(np.array(mixed)), r.frame(alone))
+            assert np.array_equal(r.mask(np.array(mixed)), r.mask(alone))
+    # Bodies whose pose lies just outside the frame still cover pixels and are still drawn.
+    for state in ([-10.0, 256.0, *far[2:]], [*far[:2], 256.0, -110.0, 0.0], [*far[:2], 550.0, 256.0, 0.0]):
+        assert not np.array_equal(r.frame(np.array(state)), empty), state
+        assert not np.array_equal(r.mask(np.array(state)), empty_mask), state
+    # Through the env: rendering any finite state works and touches nothing.
+    env = PushTEnv(obs_type="pixels", render_size=size)
+    env.reset(seed=0)
+    before = env.get_state()
+    assert np.array_equal(env.render_state([1e200, -1e200, 1e200, 1e200, 1e200]), empty)
+    assert np.array_equal(env.get_state(), before)
 
 
 def test_render_colours_target_and_render_state_leaves_env_alone():

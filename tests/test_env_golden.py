@@ -5,6 +5,12 @@ by tests/golden/make_golden.py. pymunk >= 7.4 orders simultaneous contact pairs
 differently in its solver, so there the trajectories are compared only up to the
 first step in which two shape pairs touched (recorded per step in the file);
 with pymunk < 7.4 they are compared whole.
+
+gym-pusht never clips its actions, and half of the recorded trajectories send
+absolute targets outside Box(0, 512) (their pushers leave the arena through a
+wall), which ``PushTEnv.step`` clips. So the physics is compared through
+``step_target`` (the targets exactly as recorded), and ``step`` against the
+reference up to each trajectory's first target outside the space.
 """
 
 from __future__ import annotations
@@ -32,12 +38,19 @@ def _compared_rows(index: int) -> int:
     return int(np.argmax(pairs >= 2))
 
 
-def _replay(index: int, n_rows: int) -> dict[str, np.ndarray]:
+def _inside_space(actions: np.ndarray) -> np.ndarray:
+    """(T, 2) absolute targets -> (T,) bool: inside the absolute action space Box(0, 512)."""
+    return ((actions >= 0.0) & (actions <= 512.0)).all(axis=1)
+
+
+def _replay(index: int, n_rows: int, through_step: bool = False) -> dict[str, np.ndarray]:
+    """The recorded targets replayed from the recorded start: through ``step_target`` (exactly as
+    recorded), or ``through_step`` (the agent's API, which clips into the action space)."""
     env = PushTEnv(obs_type="state", action_mode="absolute")
     _, info = env.reset(options={"state": GOLDEN["starts"][index]})
     sims, covs = [env.get_state()], [info["coverage"]]
     for action in GOLDEN["actions"][index][: n_rows - 1]:
-        _, _, _, _, info = env.step(action)
+        _, _, _, _, info = env.step(action) if through_step else env.step_target(action)
         sims.append(env.get_state())
         covs.append(info["coverage"])
     sims = np.array(sims)
@@ -51,6 +64,40 @@ def test_trajectory_matches_reference(index):
     ours = _replay(index, n)
     for key in ("obs", "agent_vel", "block_angle_raw", "coverage"):
         np.testing.assert_allclose(ours[key], GOLDEN[key][index][:n], rtol=0, atol=TOL, err_msg=key)
+
+
+@pytest.mark.parametrize("index", range(N_TRAJ))
+def test_step_matches_reference_inside_the_action_space(index):
+    # Bit for bit while every target is inside Box(0, 512); beyond, step clips (the reference does not).
+    inside = _inside_space(GOLDEN["actions"][index])
+    first_outside = len(inside) if inside.all() else int(np.argmin(inside))
+    n = min(_compared_rows(index), first_outside + 1)
+    ours = _replay(index, n, through_step=True)
+    for key in ("obs", "agent_vel", "block_angle_raw", "coverage"):
+        np.testing.assert_allclose(ours[key], GOLDEN[key][index][:n], rtol=0, atol=TOL, err_msg=key)
+
+
+def test_step_clips_the_targets_the_reference_executed_outside_the_space():
+    index = 3  # "noisy" pusher leaving the arena: its 10th target is the first outside Box(0, 512)
+    actions = GOLDEN["actions"][index]
+    k = int(np.argmin(_inside_space(actions)))
+    env = PushTEnv(obs_type="state", action_mode="absolute")
+    env.reset(options={"state": GOLDEN["starts"][index]})
+    for action in actions[:k]:
+        assert not env.step(action)[4]["action_clipped"]
+    before = env.get_state()
+    _, _, _, _, info = env.step(actions[k])
+    clipped = np.clip(actions[k], 0.0, 512.0)
+    assert info["action_clipped"] and np.array_equal(info["action_executed"], clipped)
+    assert not np.array_equal(clipped, actions[k])
+    # What step did is step_target of the clipped target; the recorded target leads elsewhere.
+    twin = PushTEnv(obs_type="state", action_mode="absolute")
+    twin.reset(options={"sim_state": before})
+    twin.step_target(clipped)
+    assert np.array_equal(env.get_state()[:2], twin.get_state()[:2])
+    twin.reset(options={"sim_state": before})
+    twin.step_target(actions[k])
+    assert not np.allclose(env.get_state()[:2], twin.get_state()[:2], atol=1e-3)
 
 
 def test_n_contacts_counts_agent_block_contacts():
@@ -149,13 +196,13 @@ def test_set_state_round_trip_continues_bit_for_bit(index):
     for env in (a, b):
         env.reset(options={"state": GOLDEN["starts"][index]})
         for action in actions[:25]:
-            env.step(action)
+            env.step_target(action)
     snapshot = b.get_state()
     b.set_state(snapshot)
     assert np.array_equal(b.get_state(), snapshot)
     for action in actions[25:75]:
-        a.step(action)
-        b.step(action)
+        a.step_target(action)
+        b.step_target(action)
         assert np.array_equal(a.get_state(), b.get_state())
 
 
@@ -173,13 +220,13 @@ def test_restore_into_fresh_world_tolerance():
             a = PushTEnv(obs_type="state", action_mode="absolute")
             a.reset(options={"state": GOLDEN["starts"][index]})
             for action in actions[:k]:
-                a.step(action)
+                a.step_target(action)
             b = PushTEnv(obs_type="state", action_mode="absolute")
             b.reset(options={"sim_state": a.get_state()})
             assert np.array_equal(b.get_state(), a.get_state())
             for t, action in enumerate(actions[k:k + 50]):
-                a.step(action)
-                b.step(action)
+                a.step_target(action)
+                b.step_target(action)
                 sa, sb = a.get_state(), b.get_state()
                 assert np.array_equal(sa[[0, 1, 5, 6]], sb[[0, 1, 5, 6]])  # the kinematic agent: exact
                 if t == 0:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -98,3 +100,33 @@ def test_bad_bundles_are_refused(tmp_path, bundle_path):
     with pytest.raises(ValueError, match="window_episodes >= 1"):
         export_bundle(tmp_path, tmp_path / "x.npz", window_episodes=0)
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_goal_replay_executes_recorded_targets_outside_the_action_space_as_recorded():
+    # The shipped bundle's expert drove the agent out through the walls: 6% of its 25-step windows
+    # hold absolute targets outside Box(0, 512), which env.step would clip. The goal replay executes
+    # them as recorded (the collector did), so the goals stay the recorded trajectory's.
+    from envs import PushTEnv
+    from envs.physics import PushTWorld
+    from wag_plan.evaluation.episodes import replay_goal
+
+    bundle = load_bundle(Path(__file__).parents[1] / "checkpoints" / "pusht" / "episodes.npz")
+    rows = valid_start_rows(bundle.episode_ends, OFFSET)
+    outside = ((bundle.action_abs < 0) | (bundle.action_abs > 512)).any(axis=1)
+    crossing = [r for r in rows if outside[r:r + OFFSET].any()][:40]
+    assert len(crossing) == 40
+    env = PushTEnv(obs_type="state", action_mode="absolute")
+    moved_by_clipping = 0.0
+    for r in crossing:
+        start, actions, _ = bundle.window(np.array([r]), OFFSET)
+        goal = replay_goal(env, start[0], actions[0])
+        world = PushTWorld()  # the targets as recorded, straight into the physics
+        world.set_sim_state(start[0])
+        for a in actions[0]:
+            world.step_to_target(float(a[0]), float(a[1]))
+        np.testing.assert_array_equal(goal, world.get_sim_state())
+        env.reset(options={"sim_state": start[0]})
+        clipped = [env.step(a.astype(np.float64))[4]["action_clipped"] for a in actions[0]]
+        assert any(clipped)
+        moved_by_clipping = max(moved_by_clipping, float(np.abs(env.get_state()[:4] - goal[:4]).max()))
+    assert moved_by_clipping > 5.0  # px: clipping would have moved these goals

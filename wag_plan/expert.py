@@ -471,7 +471,7 @@ def evaluate_expert(config: ExpertConfig = ExpertConfig(), episodes: int = 50, s
                 break
             if t == max_steps:
                 break
-            env.step(expert.act(s).astype(np.float64))
+            env.step_target(expert.act(s).astype(np.float64))  # as the collector executes them
         pos_err.append(dp)
         ang_err.append(da)
         closer += int(expert.error(env.get_state()) < err0)

@@ -88,12 +88,15 @@ def record_step(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndar
     """Fill row ``t`` (the frame before the action, the action, the target pose), take the
     absolute-mode step, record its contacts; returns the next observation.
 
-    obs: (7,) state observation; sim: (10,) ``env.get_state()``; action: (2,) float32 px target.
+    obs: (7,) state observation; sim: (10,) ``env.get_state()``; action: (2,) float32 px target,
+    executed as given (``step_target``): the expert follows the agent out through the walls, so
+    its targets may leave the action space ``Box(0, 512)``, which ``step`` would clip (the
+    relative actions stay within the 25 px pace, well inside ``Box(-1, 1)``).
     """
     record_frame(rows, t, env, obs, sim, target)
     rows["action_abs"][t] = action
     rows["action_rel"][t] = (action.astype(np.float64) - sim[:2]) / 100.0
-    obs, _, _, _, info = env.step(action.astype(np.float64))
+    obs, _, _, _, info = env.step_target(action.astype(np.float64))
     rows["contacts"][t] = info["n_contacts"]
     return obs
 

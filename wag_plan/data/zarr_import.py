@@ -22,7 +22,8 @@ from wag_plan.data.format import write_meta, write_split
 
 
 def _replay(states: np.ndarray, actions: np.ndarray, render_size: int) -> tuple[dict[str, np.ndarray], float]:
-    """Re-simulate one episode. states: (T, 5) recorded before each action; actions: (T, 2) px."""
+    """Re-simulate one episode. states: (T, 5) recorded before each action; actions: (T, 2) px,
+    executed as recorded (gym-pusht never clips them into its action space; ``record_step``)."""
     env = PushTEnv(obs_type="state", action_mode="absolute", render_size=render_size)
     # Place the first recorded pose exactly (a fresh world, velocities zero: the zarr has none).
     # Not options["state"]: the reference's set-state order moves the block by its centre-of-

@@ -10,9 +10,11 @@ i.e. global row ``start + goal_offset``.
 
 Goals are not read from the recording but replayed: the env is restored to the
 recorded start snapshot exactly (``sim_state``) and the recorded ABSOLUTE PD
-targets (``action_abs``) are executed in an absolute-mode env. The collector
-executes exactly those float32 targets, so this is the recorded trajectory's
-own input; the relative actions are derived values (``(target - pos) / 100``
+targets (``action_abs``) are executed in an absolute-mode env, through
+``step_target`` (as recorded: 1.2% of the shipped bundle's targets lie outside
+the action space ``Box(0, 512)``, where the agent is beyond a wall, and
+``step`` would clip them). The collector executes exactly those float32
+targets, so this is the recorded trajectory's own input; the relative actions are derived values (``(target - pos) / 100``
 rounded to float32). The replayed goal is therefore exactly reachable from the
 start; its deviation from the recorded state (pymunk's cached contact impulses
 are not part of a snapshot, and contact-rich pushes amplify that) is measured
@@ -249,12 +251,13 @@ def observation_state(sim_state: np.ndarray) -> np.ndarray:
 
 
 def replay_goal(env: PushTEnv, start_sim: np.ndarray, actions_abs: np.ndarray) -> np.ndarray:
-    """Restore ``start_sim`` exactly, execute the absolute targets, return the final snapshot (10,)."""
+    """Restore ``start_sim`` exactly, execute the absolute targets (goal_offset, 2) as recorded
+    (``step_target``: not clipped into the action space), return the final snapshot (10,)."""
     if env.action_mode != "absolute":
         raise ValueError("goals are replayed with the recorded absolute targets: use an absolute-mode env")
     env.reset(options={"sim_state": start_sim})
     for a in actions_abs:
-        env.step(np.asarray(a, dtype=np.float64))
+        env.step_target(np.asarray(a, dtype=np.float64))
     return env.get_state()
 
 
