@@ -60,6 +60,24 @@ def test_recorded_rows_are_the_replayed_episode(tmp_path: Path) -> None:
     assert len(window_starts(val.episode_ends, 8, 5)) == 2
 
 
+def test_recorded_actions_outside_the_space_are_the_clipped_ones_the_env_executes() -> None:
+    from wag_plan.data.record import replay_rows
+
+    episode = _random_episode(3, 12)
+    wild = episode.actions_rel.copy()
+    wild[::3] *= 10.0  # a recording from before the env clipped: |a| up to 3
+    assert (np.abs(wild) > 1).any()
+    rows = replay_rows(ExecutedEpisode(episode.start_sim, wild, episode.goal_state), render_size=16)
+    executed = np.clip(wild, -1.0, 1.0)
+    np.testing.assert_array_equal(rows["action_rel"][:-1], executed)
+    np.testing.assert_allclose(rows["action_abs"][:-1], rows["sim_state"][:-1, :2] + 100.0 * executed, atol=1e-3)
+    env = PushTEnv(obs_type="state")
+    env.reset(options={"sim_state": episode.start_sim})
+    for action in executed:
+        env.step(action.astype(np.float64))
+    np.testing.assert_array_equal(rows["sim_state"][-1], env.get_state())
+
+
 def test_record_refuses_too_few_episodes_and_an_existing_dataset(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="val split empty|train split empty"):
         record_dataset([_random_episode(0, 10)], tmp_path / "one", 64, {})

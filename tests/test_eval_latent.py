@@ -265,3 +265,58 @@ def test_within_budget_plans_reach_the_goal_in_the_steps_left(request_with_state
     whole, within = error_after_two_blocks(False, None), error_after_two_blocks(True, None)
     assert np.all(within < 0.5 * whole)
     np.testing.assert_allclose(error_after_two_blocks(True, 7), within, atol=1e-4)  # chunked: the same plans
+
+
+# --- the search inside the env's action space ----------------------------------------------------
+class CandidateSpy(KinematicStubModel):
+    """Records the largest |relative action| among the candidates the planner has rolled out."""
+
+    largest = 0.0
+
+    def rollout(self, history, history_actions, candidates, final_only=False):
+        raw = self.denormalize_actions(candidates.detach())  # the gradient planner's have a graph
+        self.largest = max(self.largest, float(np.abs(raw).max()))
+        return super().rollout(history, history_actions, candidates, final_only)
+
+
+@pytest.mark.parametrize("planner", ["cem", "icem", "mppi", "shooting", "cem-grad"])
+def test_the_latent_search_stays_inside_the_env_action_space(request_with_state, planner):
+    # std 10 in z units (2 in relative actions): unbounded, candidates would reach |a| ~ 6. Bounded,
+    # they reach the faces of Box(-1, 1) and stop there, and the plan is executed unclipped.
+    model = CandidateSpy()
+    budget = PlannerConfig(num_samples=40, num_elites=4, iterations=2, init_std=10.0, refine_steps=2)
+    agent = LatentPlanningAgent(model, lambda seed: make_planner(planner, budget, seed), LatentCost(), PROTOCOL)
+    actions = agent.plan(request_with_state, 0)
+    assert 1.0 - 1e-5 < model.largest <= 1.0 + 1e-5
+    assert np.abs(actions).max() <= 1.0
+    low, high = agent.action_bounds.low, agent.action_bounds.high  # (2 f,) z units of -1 and +1
+    np.testing.assert_allclose(model.denormalize_actions(torch.stack([low, high]).float()).reshape(2, -1),
+                               [[-1.0] * 10, [1.0] * 10], atol=1e-6)
+
+
+def test_bounded_planners_search_as_before_inside_the_box():
+    """bounded() gives each planner the box (a gradient refinement through its base), keeps a
+    planner's own bounds, and changes nothing for a search that never reaches the box."""
+    from planners import ActionBounds
+    from wag_plan.evaluation.planning import bounded
+
+    box = ActionBounds(-50.0, 50.0)
+    budget = PlannerConfig(num_samples=30, num_elites=5, iterations=3, init_std=0.1, refine_steps=2)
+    init = torch.zeros(2, 4, 3)
+
+    def cost(actions):  # smooth, minimum at 0.3: far inside the box
+        return (actions - 0.3).square().sum(dim=(-2, -1))
+
+    for name in ("cem", "icem", "mppi", "shooting", "cem-grad"):
+        planner = bounded(make_planner(name, budget, 7), box)
+        assert (planner.base if name == "cem-grad" else planner).bounds is box
+        free = make_planner(name, budget, 7)
+        assert (free.base if name == "cem-grad" else free).bounds is None
+        torch.testing.assert_close(planner.optimize(cost, init, problem_ids=[3, 4]).actions,
+                                   free.optimize(cost, init, problem_ids=[3, 4]).actions, rtol=0, atol=0)
+    own = ActionBounds(-0.5, 0.5)
+    from planners import CEM
+
+    assert bounded(CEM(bounds=own), box).bounds is own
+    stub = object()
+    assert bounded(stub, box) is stub and bounded(None, box) is None

@@ -245,3 +245,91 @@ def test_the_oracle_within_budget_simulates_only_the_steps_left(bundle, easy_epi
         oracle.pool = LengthSpyPool()
         assert oracle.plan(request, 0).shape == (3, 25, 2)
         assert [oracle.pool.lengths[k] for k in keys] == [{n} for n in expected]
+
+
+# --- actions outside the env's action space ------------------------------------------------------
+class OutOfSpaceAgent(SpyAgent):
+    """Sends a constant action per episode: outside Box(-1, 1) for even problem ids, inside for odd."""
+
+    OUTSIDE, INSIDE = np.array([3.0, -0.2]), np.array([0.2, -0.1])
+
+    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
+        self.requests.append(request)
+        rows = [self.OUTSIDE if pid % 2 == 0 else self.INSIDE for pid in request.problem_ids]
+        return np.repeat(np.stack(rows)[:, None], PROTOCOL.steps_per_plan, axis=1)
+
+
+def test_executed_actions_are_clipped_counted_and_given_to_the_next_plan(bundle, tmp_path):
+    from wag_plan.evaluation.report import format_table, overall_summary, seed_summary
+    from wag_plan.evaluation.store import ResultStore
+
+    eps = build_episodes(bundle, 2, 4, PROTOCOL.goal_offset)
+    agent = OutOfSpaceAgent()
+    out = run_seed(eps, agent, PROTOCOL, bundle.render_size)
+    executed_outside = np.float32([1.0, -0.2])  # what the env executes for [3.0, -0.2]
+    for i, tr in enumerate(out.traces):
+        sent, executed = (agent.OUTSIDE, executed_outside) if i % 2 == 0 else (agent.INSIDE, agent.INSIDE)
+        assert len(tr.actions) == PROTOCOL.budget_steps
+        np.testing.assert_array_equal(np.stack(tr.actions), np.tile(np.float32(executed), (len(tr.actions), 1)))
+        np.testing.assert_array_equal(tr.plans[0][0], np.float32(sent))  # the plan as the agent returned it
+        assert tr.actions_outside_space == (len(tr.actions) if i % 2 == 0 else 0)
+    # The second plan's history holds the executed actions, not the ones sent.
+    history = agent.requests[1].history_actions  # (n, T_h - 1, f, 2)
+    np.testing.assert_array_equal(history[0], np.broadcast_to(executed_outside, history[0].shape))
+    np.testing.assert_array_equal(history[1], np.broadcast_to(np.float32(agent.INSIDE), history[1].shape))
+    # The clipped episode is the one an in-space [1.0, -0.2] agent drives.
+    env = PushTEnv(obs_type="state")
+    env.reset(options={"sim_state": eps[0].start_sim})
+    for _ in range(PROTOCOL.budget_steps):
+        env.step(np.array([1.0, -0.2]))
+    np.testing.assert_array_equal(out.traces[0].state[-1], env.world.observation_state().astype(np.float32))
+
+    result = seed_summary(2, out)
+    assert [r["actions_outside_space"] for r in result["records"]] == [50, 0, 50, 0]
+    assert result["actions_outside_space"] == 100
+    store = ResultStore(tmp_path, {"model": "none", "planner": "out-of-space"})
+    store.save_seed(2, result)
+    header = {"model": "none", "planner": "out-of-space", "planner_budget": "none"}
+    summary = overall_summary([store.load_seed(2)], header, 1.0)
+    saved = __import__("json").loads(store.save_results(summary).read_text())
+    assert saved["actions_outside_space"] == 100 and saved["seeds"][0]["actions_outside_space"] == 100
+    assert "outside the action space Box(-1, 1) (clipped by the env): 100" in format_table(summary)
+
+
+def test_simulated_rollouts_clip_as_the_env_does(easy_episodes):
+    from wag_plan.evaluation.simulate import rollout_states
+
+    snaps = np.stack([e.start_sim for e in easy_episodes[:1]])
+    sent = np.tile(np.array([4.0, -0.3]), (1, 1, 6, 1))  # (P, N, T, 2), outside Box(-1, 1)
+    clipped = np.tile(np.array([1.0, -0.3]), (1, 1, 6, 1))
+    env = PushTEnv(obs_type="state")
+    env.reset(options={"sim_state": snaps[0]})
+    for a in sent[0, 0]:
+        env.step(a)
+    np.testing.assert_array_equal(rollout_states(snaps, sent), rollout_states(snaps, clipped))
+    np.testing.assert_array_equal(rollout_states(snaps, sent)[0, 0, -1], env.get_state()[:5])
+
+
+class ActionSpyPool(SimulatorPool):
+    """Records the largest |relative action| of the candidates the oracle simulates."""
+
+    def __init__(self) -> None:
+        super().__init__(1)
+        self.largest = 0.0
+
+    def costs(self, snapshots, goals, actions_rel, cost):
+        self.largest = max(self.largest, float(np.abs(actions_rel).max()))
+        return super().costs(snapshots, goals, actions_rel, cost)
+
+
+def test_the_oracle_searches_inside_the_action_space(bundle, easy_episodes):
+    # A wide search (std 8 in z units: ~1.3 in relative actions) would sample far outside Box(-1, 1);
+    # bounded, its candidates reach the faces but never pass them, and the env executes the plan as is.
+    m, s = bundle.meta["action_rel_mean"], bundle.meta["action_rel_std"]
+    budget = PlannerConfig(num_samples=16, num_elites=4, iterations=2, init_std=8.0)
+    oracle = OracleAgent(lambda seed: make_planner("cem", budget, seed), PROTOCOL, m, s)
+    oracle.pool = ActionSpyPool()
+    out = run_seed(easy_episodes[:2], oracle, PROTOCOL, bundle.render_size)
+    assert 1.0 - 1e-6 < oracle.pool.largest <= 1.0 + 1e-6
+    assert all(np.abs(p).max() <= 1.0 for tr in out.traces for p in tr.plans)
+    assert sum(tr.actions_outside_space for tr in out.traces) == 0

@@ -52,3 +52,24 @@ def test_pooled_timings_say_when_resumed_seeds_ran_on_another_device() -> None:
     assert "MIXED: seeds ran on cpu, cuda" in format_table(mixed)
     # A seed file written before devices were recorded pools without a claim either way.
     assert overall_summary([_seed_result(0, None)], header, 3.0)["timing_devices"] == []
+
+
+def test_actions_outside_the_space_are_totalled_and_older_seeds_still_resume(tmp_path: Path) -> None:
+    from wag_plan.evaluation.report import format_table, overall_summary
+
+    header = {"model": "wag", "planner": "cem", "planner_budget": "300/30/30"}
+    counted = [{**_seed_result(0, "cpu"), "actions_outside_space": 3}, {**_seed_result(1, "cpu"),
+                                                                        "actions_outside_space": 4}]
+    summary = overall_summary(counted, header, 6.0)
+    assert summary["actions_outside_space"] == 7 and [s["actions_outside_space"] for s in summary["seeds"]] == [3, 4]
+    assert "(clipped by the env): 7" in format_table(summary)
+    # A seed saved before the count existed (same configuration, so the same fingerprint) resumes;
+    # the total is then unknown rather than an undercount.
+    store = ResultStore(tmp_path, CONFIG)
+    store.save_seed(0, _seed_result(0, "cpu"))
+    resumed = ResultStore(tmp_path, CONFIG).load_seed(0)
+    assert resumed is not None and "actions_outside_space" not in resumed
+    mixed = overall_summary([resumed, counted[1]], header, 6.0)
+    assert mixed["actions_outside_space"] is None
+    assert "actions_outside_space" not in mixed["seeds"][0] and mixed["seeds"][1]["actions_outside_space"] == 4
+    assert "(clipped by the env): n/a" in format_table(mixed)

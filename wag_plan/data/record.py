@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from envs import PushTEnv
-from envs.pusht_env import RELATIVE_ACTION_SCALE
+from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW, RELATIVE_ACTION_SCALE
 from wag_plan.atomic_io import save_npz_atomic
 from wag_plan.data.collect import build_meta, empty_rows, record_frame
 from wag_plan.data.format import PARTIAL_DIR, write_meta, write_split
@@ -78,10 +78,15 @@ def load_seed_episodes(out: str | os.PathLike, seed: int) -> list[ExecutedEpisod
 
 
 def replay_rows(episode: ExecutedEpisode, render_size: int) -> dict[str, np.ndarray]:
-    """The episode's per-row arrays (T + 1, ...) named as in docs/FORMATS.md."""
+    """The episode's per-row arrays (T + 1, ...) named as in docs/FORMATS.md.
+
+    The actions are clipped into the env's space ``Box(-1, 1)`` first, as the env executes them:
+    the evaluation records executed actions, which are inside it, but a recording made before the
+    env clipped may hold actions outside it, and the rows must say what moved the world.
+    """
     env = PushTEnv(obs_type="state", action_mode="relative", render_size=render_size)
     obs, _ = env.reset(options={"sim_state": np.asarray(episode.start_sim, dtype=np.float64)})
-    actions = np.asarray(episode.actions_rel, dtype=np.float32)
+    actions = np.clip(np.asarray(episode.actions_rel, dtype=np.float32), RELATIVE_ACTION_LOW, RELATIVE_ACTION_HIGH)
     n = len(actions) + 1
     rows = empty_rows(n, render_size)
     target = np.asarray(episode.goal_state, dtype=np.float32)[2:5]

@@ -1,7 +1,10 @@
 """Planning agents: the lower bounds (noop, random) and the latent world-model planner.
 
 Every agent receives a :class:`~wag_plan.evaluation.protocol.PlanRequest` (arrays of
-observations only) and returns relative env actions ``(n, steps, 2)``.
+observations only) and returns relative env actions ``(n, steps, 2)``. The env clips
+actions into its space ``Box(-1, 1)``; the planning agents therefore search inside it
+(their planners are bounded to it in z-scored units, :func:`token_bounds`), so that
+every candidate the model scores is an action the env executes as it is.
 """
 
 from __future__ import annotations
@@ -13,9 +16,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW
+from planners import ActionBounds
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
 from wag_plan.evaluation.cost_trace import CostTrace
 from wag_plan.evaluation.costs import LatentCost, blocks_in_budget
+from wag_plan.evaluation.planning import bounded
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
 
 GPU_ROLLOUT_CHUNK = 16_384
@@ -26,6 +32,24 @@ PlannerFactory = Callable[[int], Any]
 Proposal = Callable[[LatentState, LatentState, np.ndarray], Tensor]
 """(last observed latents (n, ...), goal latents (n, ...), env steps executed so far (n,) int64)
 -> z-scored action blocks (n, H, 2 f)."""
+
+
+def token_bounds(normalize: Callable[[np.ndarray], Tensor], frameskip: int) -> ActionBounds:
+    """The env's relative action space ``Box(-1, 1)`` in z-scored token units: bounds (2 f,).
+
+    normalize: raw relative action blocks (..., f, 2) -> z-scored tokens (..., 2 f) (a model's
+    ``normalize_actions``). z-scoring is increasing per component, so the box maps to a box.
+    """
+    low = normalize(np.full((1, frameskip, 2), RELATIVE_ACTION_LOW, dtype=np.float64))
+    high = normalize(np.full((1, frameskip, 2), RELATIVE_ACTION_HIGH, dtype=np.float64))
+    return ActionBounds(torch.as_tensor(low).reshape(-1).double().cpu(),
+                        torch.as_tensor(high).reshape(-1).double().cpu())
+
+
+def clip_to_action_space(actions: np.ndarray) -> np.ndarray:
+    """Relative actions (...) clipped into ``Box(-1, 1)``: a bounded search's plan comes back from
+    z-scored units within rounding (~1e-7) of the faces, and the env is to execute it unclipped."""
+    return np.clip(actions, RELATIVE_ACTION_LOW, RELATIVE_ACTION_HIGH)
 
 
 def plan_seed(seed: int, plan_index: int) -> int:
@@ -98,7 +122,12 @@ class LatentPlanningAgent:
     best one: ``LatentCostConfig.cost_over``).
 
     proposal: where the search starts (default: the zero action, the protocol's
-    init); with ``planner_factory`` None the proposal is executed as it is.
+    init); with ``planner_factory`` None the proposal is executed as it is (the env
+    clips what falls outside its space, and the evaluation counts it).
+
+    The search runs inside the env's action space (:func:`token_bounds` of the
+    model's action statistics; a planner with bounds of its own keeps them), so
+    the rollouts score what the env will execute.
     """
 
     privileged = False
@@ -119,6 +148,14 @@ class LatentPlanningAgent:
         self.observes_state = bool(model.observes_state)
         self.seed = 0
         self.cost_trace = CostTrace()
+        self._action_bounds: ActionBounds | None = None
+
+    @property
+    def action_bounds(self) -> ActionBounds:
+        """The env's action space in the model's z-scored token units (2 f,), where the search runs."""
+        if self._action_bounds is None:  # built on first use: a proposal-only agent never needs it
+            self._action_bounds = token_bounds(self.model.normalize_actions, self.model.frameskip)
+        return self._action_bounds
 
     def reset(self, seed: int) -> None:
         self.seed = int(seed)
@@ -214,7 +251,7 @@ class LatentPlanningAgent:
             if self.planner_factory is None:
                 chosen = init
             else:
-                planner = self.planner_factory(plan_seed(self.seed, plan_index))
+                planner = bounded(self.planner_factory(plan_seed(self.seed, plan_index)), self.action_bounds)
                 with torch.inference_mode(False):
                     # Ordinary copies: a gradient planner differentiates through the rollout, and
                     # autograd may not save tensors made in inference mode.
@@ -229,4 +266,5 @@ class LatentPlanningAgent:
                 self.cost_trace.record(plan_index, plan.history)
                 chosen = plan.actions
             actions = self.model.denormalize_actions(chosen)  # (n, H, f, 2)
-        return actions.reshape(request.n, proto.horizon * proto.frameskip, 2)
+        actions = actions.reshape(request.n, proto.horizon * proto.frameskip, 2)
+        return actions if self.planner_factory is None else clip_to_action_space(actions)

@@ -14,8 +14,8 @@ targets (``action_abs``) are executed in an absolute-mode env, through
 ``step_target`` (as recorded: 1.2% of the shipped bundle's targets lie outside
 the action space ``Box(0, 512)``, where the agent is beyond a wall, and
 ``step`` would clip them). The collector executes exactly those float32
-targets, so this is the recorded trajectory's own input; the relative actions are derived values (``(target - pos) / 100``
-rounded to float32). The replayed goal is therefore exactly reachable from the
+targets, so this is the recorded trajectory's own input; the relative actions
+are derived values (``(target - pos) / 100`` rounded to float32). The replayed goal is therefore exactly reachable from the
 start; its deviation from the recorded state (pymunk's cached contact impulses
 are not part of a snapshot, and contact-rich pushes amplify that) is measured
 and reported.

@@ -15,6 +15,15 @@ the start frame (pixels, proprio, state) and missing actions are the zero
 RELATIVE action (PD target = the agent's position, i.e. "the agent stood
 still"), which the model then z-scores with its own statistics. The second
 plan (after 25 executed steps) always sees a full, real history.
+
+Actions: the env clips an action outside its space ``Box(-1, 1)`` into it. The
+trace keeps the EXECUTED (clipped) actions, so that the model's history and a
+recording (``evaluate --record``, training data) hold what the env did, and
+counts per episode the executed steps whose action the agent sent outside the
+space (``actions_outside_space`` in results.json). The planning agents search
+inside the space (``agents.token_bounds``), so for them it stays 0 unless their
+search leaves it; the proposal policy alone, the random baseline or an outside
+agent may exceed it.
 """
 
 from __future__ import annotations
@@ -123,7 +132,9 @@ class EpisodeTrace:
     """What the loop observed in one episode (kept for records and videos).
 
     pixels (T+1, H, W, 3), proprio (T+1, 4), state (T+1, 7), actions (T, 2); T = steps executed.
-    plans: the relative actions (steps, 2) returned by each plan; plan_steps: the step each began.
+    actions are the executed ones (the env's ``info["action_executed"]``: clipped into its space).
+    plans: the relative actions (steps, 2) returned by each plan, as returned; plan_steps: the
+    step each began. actions_outside_space: executed steps whose action was outside the space.
     """
 
     pixels: list[np.ndarray]
@@ -136,6 +147,7 @@ class EpisodeTrace:
     pos_error: float = float("nan")
     angle_error: float = float("nan")
     min_pos_error: float = float("inf")
+    actions_outside_space: int = 0
 
 
 @dataclass(frozen=True)
@@ -242,7 +254,10 @@ def run_seed(episodes: Sequence[EvalEpisode], agent: Agent, protocol: ProtocolCo
                 tr.pixels.append(obs["pixels"])
                 tr.proprio.append(obs["proprio"])
                 tr.state.append(obs["state"].astype(np.float64))
-                tr.actions.append(actions[row, k].astype(np.float32))
+                # What the env executed (clipped into its space): the model's history and any
+                # recording must see the actions that moved the world.
+                tr.actions.append(info["action_executed"].astype(np.float32))
+                tr.actions_outside_space += int(info["action_clipped"])
                 tr.pos_error, tr.angle_error = info["pos_error"], info["angle_error"]
                 tr.min_pos_error = min(tr.min_pos_error, tr.pos_error)
                 if info["is_success"] and tr.success_step is None:

@@ -18,9 +18,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wag_plan.evaluation.agents import PlannerFactory, plan_seed
+from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW
+from planners import ActionBounds
+from wag_plan.evaluation.agents import PlannerFactory, clip_to_action_space, plan_seed
 from wag_plan.evaluation.config import OracleCostConfig, ProtocolConfig
 from wag_plan.evaluation.cost_trace import CostTrace
+from wag_plan.evaluation.planning import bounded
 from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
 from wag_plan.evaluation.simulate import rollout_costs, rollout_states
 
@@ -69,6 +72,9 @@ class OracleAgent:
 
     start_from: an agent whose plan (relative actions (n, steps, 2), from observations only,
     e.g. the proposal policy) is where the search starts; None = the zero action.
+
+    The search runs inside the env's action space ``Box(-1, 1)`` (in token units), and the
+    simulated rollouts clip as the env does (``simulate.rollout_states``).
     """
 
     name = "oracle"
@@ -85,6 +91,9 @@ class OracleAgent:
         # One action token = f relative actions, step-major: tile the 2-d statistics.
         self.mean = np.tile(np.asarray(action_mean, dtype=np.float64).reshape(2), f)
         self.std = np.tile(np.asarray(action_std, dtype=np.float64).reshape(2), f)
+        # The env's action space in token units (2 f,): z-scoring is increasing per component.
+        self.action_bounds = ActionBounds(torch.as_tensor((RELATIVE_ACTION_LOW - self.mean) / self.std),
+                                          torch.as_tensor((RELATIVE_ACTION_HIGH - self.mean) / self.std))
         self.pool = SimulatorPool(workers)
         self.seed = 0
         self.cost_trace = CostTrace()
@@ -123,7 +132,7 @@ class OracleAgent:
                 costs[ix] = self.pool.costs(snapshots[ix], goals[ix], rel[ix, :, :length], self.cost)
             return torch.as_tensor(costs, dtype=actions.dtype, device=actions.device)
 
-        planner = self.planner_factory(plan_seed(self.seed, plan_index))
+        planner = bounded(self.planner_factory(plan_seed(self.seed, plan_index)), self.action_bounds)
         if self.start_from is None:
             init = torch.zeros(request.n, p.horizon, p.action_dim, dtype=torch.float64)
         else:
@@ -131,7 +140,7 @@ class OracleAgent:
         with torch.inference_mode():
             plan = planner.optimize(cost_fn, init, problem_ids=[int(i) for i in request.problem_ids])
         self.cost_trace.record(plan_index, plan.history)
-        return self._to_rel(plan.actions.cpu().numpy())
+        return clip_to_action_space(self._to_rel(plan.actions.cpu().numpy()))
 
     def close(self) -> None:
         self.pool.close()

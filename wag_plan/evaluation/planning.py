@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from wag_plan.evaluation.config import GRADIENT_PLANNERS, PlannerConfig
@@ -41,3 +42,22 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
         return cls(num_samples=c.num_samples, iterations=c.iterations, init_std=c.init_std,
                    temperature=c.mppi_temperature, seed=seed)
     return cls(num_samples=c.num_samples * c.iterations, init_std=c.init_std, seed=seed)
+
+
+def bounded(planner: Any, bounds: Any) -> Any:
+    """A fresh ``planners`` optimiser that searches inside ``bounds`` (a ``planners.ActionBounds``).
+
+    The agents bound every search to the env's action space (in their z-scored units), so that
+    the candidates a model scores are the actions the env executes (it clips the rest). A planner
+    with bounds of its own keeps them; a gradient refinement is bounded through its base (it
+    clamps into its base's bounds); anything else (a test stub) is returned as it is. The planner
+    is rebuilt from its settings, so it must not have planned yet (its seed starts it afresh).
+    """
+    if not dataclasses.is_dataclass(planner) or isinstance(planner, type):
+        return planner
+    names = {f.name for f in dataclasses.fields(planner)}
+    if "bounds" in names:
+        return planner if planner.bounds is not None else dataclasses.replace(planner, bounds=bounds)
+    if "base" in names:
+        return dataclasses.replace(planner, base=bounded(planner.base, bounds))
+    return planner

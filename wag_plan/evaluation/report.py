@@ -63,6 +63,7 @@ def episode_records(outcome: SeedOutcome) -> list[dict[str, Any]]:
             "trivial": tr.success_step == 0, "steps": len(tr.actions),
             "final_pos_error_px": _r(tr.pos_error), "final_angle_error_rad": _r(tr.angle_error),
             "min_pos_error_px": _r(tr.min_pos_error),
+            "actions_outside_space": int(tr.actions_outside_space),
             "final_state": [_r(v) for v in np.asarray(tr.state[-1])[:5]],
             "outcome": failure_class(np.asarray(tr.state), ep.goal_state, tr.success_step is not None),
         })
@@ -79,6 +80,8 @@ def seed_summary(seed: int, outcome: SeedOutcome) -> dict[str, Any]:
         "trivial": int(sum(r["trivial"] for r in records)),
         "plan_seconds": float(sum(outcome.plan_seconds)), "plan_calls": len(outcome.plan_seconds),
         "episode_plans": int(sum(outcome.plans_per_call)), "wall_time_s": float(outcome.wall_seconds),
+        # Executed steps whose action the agent sent outside the env's space Box(-1, 1) (clipped).
+        "actions_outside_space": int(sum(r["actions_outside_space"] for r in records)),
         "records": records,
     }
 
@@ -92,6 +95,8 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
     n_calls = sum(s["plan_calls"] for s in seeds)
     deviation = [r["goal_replay_deviation"] for r in records]
     devices = sorted({s["device"] for s in seeds if s.get("device")})
+    # Seeds resumed from a run made before the env clipped carry no count: the total is then unknown.
+    outside = [s.get("actions_outside_space") for s in seeds]
 
     def mean_of(key: str) -> float | None:
         vals = [r[key] for r in records if r[key] is not None]
@@ -117,9 +122,10 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
         "wall_time_s": float(wall_time_s),
         "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
         "outcomes": {name: sum(r.get("outcome") == name for r in records) for name in FAILURE_CLASSES},
+        "actions_outside_space": int(sum(outside)) if seeds and None not in outside else None,
         "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
                                      "plan_seconds", "episode_plans", "wall_time_s", "device",
-                                     "cost_over_iterations")
+                                     "cost_over_iterations", "actions_outside_space")
                    if k in s} for s in seeds],
         "records": records,
     }
@@ -147,6 +153,8 @@ def format_table(summary: dict[str, Any]) -> str:
         + (f"; MIXED: seeds ran on {', '.join(summary['timing_devices'])} (per-seed s/plan above)"
            if len(summary.get("timing_devices", [])) > 1 else ""),
         "outcomes: " + ", ".join(f"{name} {count}" for name, count in summary.get("outcomes", {}).items()),
+        f"executed actions outside the action space Box(-1, 1) (clipped by the env): "
+        f"{_fmt_count(summary.get('actions_outside_space'))}",
         f"total wall time: {summary['wall_time_s']:.1f} s",
         one_line(summary),
     ]
@@ -155,6 +163,10 @@ def format_table(summary: dict[str, Any]) -> str:
 
 def _fmt(x: float | None, nd: int) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
+
+
+def _fmt_count(n: int | None) -> str:
+    return "n/a (a seed resumed from a run that did not count them)" if n is None else str(n)
 
 
 def one_line(summary: dict[str, Any]) -> str:

@@ -6,7 +6,7 @@ import numpy as np
 
 from envs.geometry import goal_errors
 from envs.physics import PushTWorld
-from envs.pusht_env import RELATIVE_ACTION_SCALE
+from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW, RELATIVE_ACTION_SCALE
 
 
 def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: bool = True,
@@ -20,7 +20,10 @@ def rollout_states(snapshots: np.ndarray, actions_rel: np.ndarray, every_step: b
     Each candidate runs in a freshly built world: reusing one would carry
     pymunk's cached contact impulses from one candidate into the next, making
     costs depend on evaluation order (and so on how work is split over workers).
+    Actions outside the env's space ``Box(-1, 1)`` are clipped into it, as the env's
+    ``step`` does (actions inside it are unchanged, bit for bit).
     """
+    actions_rel = np.clip(actions_rel, RELATIVE_ACTION_LOW, RELATIVE_ACTION_HIGH)
     p, n, steps, _ = actions_rel.shape
     width = 7 if with_velocity else 5  # the snapshot's first 7 values are the observation layout
     out = np.empty((p, n, steps if every_step else 1, width))
