@@ -23,6 +23,7 @@ import torch
 
 from envs import PushTRenderer
 from envs.geometry import AGENT_RADIUS, WORLD_SIZE, t_polygons
+from wag_plan.evaluation.agents import clip_to_action_space
 from wag_plan.evaluation.config import ProtocolConfig
 from wag_plan.evaluation.loop import SeedOutcome, build_request
 
@@ -85,7 +86,9 @@ def _model_views(agent: Any, outcome: SeedOutcome, i: int, protocol: ProtocolCon
                                 protocol.budget_steps - t, model.observes_state)
             history, hist_actions, _ = agent.encode_request(req)
             steps = plan.shape[0] // protocol.frameskip
-            tokens = model.normalize_actions(plan[: steps * protocol.frameskip].reshape(1, steps, protocol.frameskip, 2))
+            # Clipped into the action space as the env executed it (a policy's plan may leave it).
+            executed = clip_to_action_space(plan[: steps * protocol.frameskip])
+            tokens = model.normalize_actions(executed.reshape(1, steps, protocol.frameskip, 2))
             predicted.append(model.rollout(history, hist_actions, tokens).slots[0])  # (H, S, D)
         views: dict[str, Any] = {"observed": observed.slots[0], "predicted": predicted}
         views["observed_graph"] = model.slot_graph(observed.slots[0]).cpu().numpy()
