@@ -70,11 +70,12 @@ class ReproduceConfig:
     episodes: int = 2000
     val_episodes: int = 150
     episode_steps: int = 200
-    encoder_kind: str = "supervised"
-    # The shipped run's 40 minutes. A fresh 60-minute run (runs/reproduce_v6) reached decoder fg-ARI
-    # 0.909 (0.899 here) but its last weights held the agent less reliably (order 0.94), and every
-    # planner did worse with it (WaG + CEM 21.3% vs 26.7%; README, Object encoder).
-    encoder_minutes: float = 40.0
+    # The pose encoder: its slots locate the block to ~2 px / 0.02 rad against the Slot Attention
+    # encoder's 15 px / 0.22 rad, and their distance ranks pose moves, rotations included (README,
+    # Object encoder). Its 12,000-step schedule ends in ~12 minutes on 2 cores; 20 is the cap.
+    # (--encoder-kind supervised --encoder-minutes 40 was the previous pipeline.)
+    encoder_kind: str = "pose"
+    encoder_minutes: float = 20.0
     # The latest encoder weights: the best attention-mask score (the selection of earlier versions)
     # picked weights whose slots found the block within 24.4 px against the last weights' 17.0 px; the
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
@@ -241,8 +242,10 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               "--resume", p["encoder"].with_name(p["encoder"].name + ".state.pt"),
               outputs=(p["encoder"], p["encoder"].with_name(p["encoder"].name + ".state.pt"))),
         Stage("encoder-report", ["encoder-report", "--checkpoint", str(p["encoder"]), "--data", str(p["data"]),
+                                 "--readout-frames", "5000", "--ruler-bases", "40",
+                                 "--ruler-png", str(out / "encoder_ruler.png"),
                                  "--json", str(p["encoder_report"]), "--png", str(out / "encoder_report.png")],
-              None, outputs=(p["encoder_report"], out / "encoder_report.png")),
+              None, outputs=(p["encoder_report"], out / "encoder_report.png", out / "encoder_ruler.png")),
         Stage("encode", ["encode", "--data", str(p["data"]), "--checkpoint", str(p["encoder"]),
                          "--device", cfg.device], None, outputs=(p["data"] / "slots",)),
         Stage("train", ["train", "--data", str(p["data"]), "--predictor", cfg.predictor,
@@ -498,7 +501,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=defaults.episodes, help="training episodes to collect")
     p.add_argument("--val-episodes", type=int, default=defaults.val_episodes)
     p.add_argument("--episode-steps", type=int, default=defaults.episode_steps)
-    p.add_argument("--encoder-kind", choices=("supervised", "unsupervised", "state"), default=defaults.encoder_kind)
+    p.add_argument("--encoder-kind", choices=("pose", "supervised", "unsupervised", "state"),
+                   default=defaults.encoder_kind)
     p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
     p.add_argument("--encoder-keep", choices=("best", "last"), default=defaults.encoder_keep,
                    help="encoder weights to use: the latest (default) or the best validation score")

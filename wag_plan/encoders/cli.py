@@ -25,6 +25,8 @@ def _train(args: argparse.Namespace) -> int:
         save_torch_atomic(args.out, enc.checkpoint({"objective": "state"}))
         print(f"wrote state encoder {args.out} (hash {enc.encoder_hash()}); it has nothing to train")
         return 0
+    if args.kind == "pose":
+        return _train_pose(args)
     from wag_plan.encoders.training import TrainConfig, train_slot_encoder
     if args.steps is None and args.minutes is None:
         raise ValueError("give --minutes and/or --steps")
@@ -42,12 +44,33 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_pose(args: argparse.Namespace) -> int:
+    from wag_plan.encoders.pose_encoder import PoseEncoderConfig
+    from wag_plan.encoders.pose_training import PoseTrainConfig, train_pose_encoder
+    cfg = PoseTrainConfig(seed=args.seed)
+    for flag, field in (("steps", "steps"), ("batch_size", "batch_size"), ("val_every", "val_every")):
+        if getattr(args, flag):
+            cfg = replace(cfg, **{field: getattr(args, flag)})
+    info = train_pose_encoder(args.out, args.data, minutes=args.minutes, cfg=cfg,
+                              model_cfg=PoseEncoderConfig(image_size=args.image_size), resume=args.resume,
+                              device=args.device, keep=args.keep)
+    e = info["val"]["val" if "val" in info["val"] else "random"]
+    print(f"{args.keep} checkpoint {args.out}: step {info['step']} ({info['train_s'] / 60:.1f} min) pose errors: "
+          f"agent {e['agent_px']:.2f} px, block {e['block_px']:.2f} px / {e['angle_rad']:.4f} rad, "
+          f"{100 * e['within_success']:.1f}% within success; trained {info['total_steps']} steps in all")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     _threads(args)
     from wag_plan.encoders.loading import load_encoder
     from wag_plan.encoders.report import report
-    res = report(load_encoder(args.checkpoint), args.data, n_frames=args.frames, png=args.png,
-                 readout_frames=args.readout_frames)
+    encoder = load_encoder(args.checkpoint)
+    res = report(encoder, args.data, n_frames=args.frames, png=args.png, readout_frames=args.readout_frames)
+    if args.ruler_bases:
+        from wag_plan.encoders.ruler import ruler_sweeps
+        size = getattr(getattr(encoder, "config", None), "image_size", 64)
+        res.update(ruler_sweeps(encoder, n_bases=args.ruler_bases, image_size=size, png=args.ruler_png))
     for k, v in res.items():
         print(f"  {k:28s} {v:.4f}" if isinstance(v, float) else f"  {k:28s} {v}")
     if args.json:
@@ -78,12 +101,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="checkpoint to write (see --keep)")
     p.add_argument("--keep", choices=("best", "last"), default="best",
                    help="write the best-validation-score weights (default) or the latest ones to --out")
-    p.add_argument("--kind", choices=("supervised", "unsupervised", "state"), default="supervised")
+    p.add_argument("--kind", choices=("pose", "supervised", "unsupervised", "state"), default="pose",
+                   help="pose (default): keypoint slots supervised by the simulator's poses; supervised: Slot "
+                        "Attention supervised by the renderer's masks; unsupervised: Slot Attention from "
+                        "reconstruction alone; state: tokens from the simulator state (an ablation)")
+    p.add_argument("--image-size", type=int, default=64, help="frame size the pose encoder reads (--kind pose "
+                   "without --data; with --data it must match the dataset's)")
     p.add_argument("--minutes", type=float,
                    help="wall-clock training budget of the run in total: with --resume, the time the saved "
                         "state already trained counts (0 with --resume --keep last writes the state's latest "
                         "weights without training; with --keep best, OUT already holds the best)")
-    p.add_argument("--steps", type=int, help="total number of training steps")
+    p.add_argument("--steps", type=int, help="total number of training steps (--kind pose: the length of its "
+                   "cosine schedule, default 12000)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--val-every", type=int, help="steps between validations (default 250)")
     p.add_argument("--resume", action="store_true", help="continue from OUT.state.pt")
@@ -98,6 +127,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=1000)
     p.add_argument("--readout-frames", type=int, default=0,
                    help="also fit a ridge pose readout from the slots on this many train frames (0: off)")
+    p.add_argument("--ruler-bases", type=int, default=0,
+                   help="also rank slot distance against pose distance over controlled moves from this many "
+                        "random base states (the ruler sweeps; 0: off)")
+    p.add_argument("--ruler-png", help="with --ruler-bases: a scatter plot of the sweeps")
     p.add_argument("--png")
     p.add_argument("--json")
     p.add_argument("--threads", type=int)
@@ -113,6 +146,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _train_checked(args: argparse.Namespace) -> int:
-    if args.kind != "state" and not args.data:
-        raise ValueError("--data is required to train a slot encoder")
+    if args.kind in ("supervised", "unsupervised") and not args.data:
+        raise ValueError(f"--data is required to train a --kind {args.kind} slot encoder")
     return _train(args)

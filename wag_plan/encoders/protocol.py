@@ -61,5 +61,7 @@ def hash_config_and_weights(kind: str, config: dict[str, Any], state_dict: dict[
         h.update(name.encode())
         h.update(str(t.dtype).encode())
         h.update(str(tuple(t.shape)).encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        # reshape(-1): a channels-last weight with a size-1 dimension counts as contiguous yet keeps
+        # a stride > 1 there, which view() refuses; the flattened bytes are the same either way.
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()[:16]

@@ -11,6 +11,8 @@ import torch
 
 from wag_plan.atomic_io import write_png_atomic
 from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows, random_states
+from wag_plan.encoders.metrics import decomposition_metrics
+from wag_plan.encoders.pose_encoder import PoseSlotEncoder
 from wag_plan.encoders.protocol import ObjectEncoder
 from wag_plan.encoders.slot_attention import SlotAutoencoder
 from wag_plan.encoders.training import evaluate, predict_masks
@@ -65,6 +67,8 @@ def report(encoder: ObjectEncoder, data_dir: str | Path | None, n_frames: int = 
            png: str | Path | None = None, n_show: int = 8, readout_frames: int = 0) -> dict[str, Any]:
     """Decomposition metrics of ``n_frames`` val frames; with ``readout_frames`` > 0 (and a dataset) also
     :func:`slot_pose_precision` fitted on that many train frames."""
+    if isinstance(encoder, PoseSlotEncoder):
+        return _pose_report(encoder, data_dir, n_frames, png, n_show, readout_frames)
     if not isinstance(encoder, SlotAutoencoder):
         return {"encoder_kind": encoder.kind, "note": "state encoder: tokens come from the simulator state; "
                 "no masks to score", "encoder_hash": encoder.encoder_hash()}
@@ -79,6 +83,28 @@ def report(encoder: ObjectEncoder, data_dir: str | Path | None, n_frames: int = 
     if png is not None:
         attn, dec, recon = predict_masks(encoder, pixels[:n_show])
         write_png(png, pixels[:n_show], recon, attn.astype(np.float32), dec.astype(np.float32), masks[:n_show])
+    return res
+
+
+def _pose_report(encoder: PoseSlotEncoder, data_dir: str | Path | None, n_frames: int, png: str | Path | None,
+                 n_show: int, readout_frames: int) -> dict[str, Any]:
+    """The pose encoder's report: the decomposition metrics of the masks its ``decode`` draws from the
+    slots alone, the precision of the poses it reads and, with ``readout_frames``, of a ridge readout."""
+    pixels, states, masks = held_out_frames(data_dir, n_frames, size=encoder.config.image_size)
+    slots = torch.as_tensor(_encode(encoder, pixels))
+    recon, dec = encoder.decode(slots)
+    res: dict[str, Any] = decomposition_metrics(masks, dec.numpy())
+    res.update({f"pose_{k}": v for k, v in pose_errors(encoder.poses(pixels).numpy(), states).items()})
+    if readout_frames > 0:
+        if data_dir is None:
+            raise ValueError("--readout-frames needs --data (the readout is fitted on the train split)")
+        res.update(slot_pose_precision(encoder, data_dir, pixels, states, readout_frames))
+    res["encoder_kind"] = encoder.kind
+    res["encoder_hash"] = encoder.encoder_hash()
+    if png is not None:
+        rec = ((recon[:n_show].clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).numpy()
+        d = dec[:n_show].numpy()
+        write_png(png, pixels[:n_show], rec, d, d, masks[:n_show])
     return res
 
 
