@@ -19,8 +19,8 @@ from wag_plan.encoders.ruler import ruler_sweeps
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-TINY = PoseEncoderConfig(channels=12, dilations=(1, 2))
-TINY_TRAIN = PoseTrainConfig(batch_size=32, steps=150, lr=3e-3, warmup_steps=10, val_every=150, val_frames=64)
+TINY = PoseEncoderConfig(channels=16, dilations=(1, 2))
+TINY_TRAIN = PoseTrainConfig(batch_size=32, steps=300, lr=3e-3, warmup_steps=10, val_every=300, val_frames=64)
 
 
 @pytest.fixture(scope="module")
@@ -186,3 +186,42 @@ def test_ruler_of_exact_pose_slots_is_perfect_on_single_moves():
     for sweep in ("block_translation", "block_rotation", "agent_translation"):
         assert res[f"ruler_{sweep}_spearman"] == pytest.approx(1.0)
     assert 0.8 < res["ruler_block_mixed_spearman"] < 1.0
+
+
+def test_encode_refuses_a_dataset_of_another_size_before_writing(trained, tmp_path):
+    write_random_frames(tmp_path / "d96", n_train=4, n_val=2, seed=0, size=96)
+    enc = load_encoder(trained[0])
+    from wag_plan.encoders import encode_dataset
+    with pytest.raises(ValueError, match="96 px frames but the encoder reads 64 px"):
+        encode_dataset(tmp_path / "d96", enc, progress=False)
+    assert not (tmp_path / "d96" / "slots").exists()
+
+
+def test_the_latent_cost_reads_pose_slots_as_the_squared_pose_error():
+    from types import SimpleNamespace
+
+    from wag_plan.evaluation.config import LatentCostConfig
+    from wag_plan.evaluation.costs import LatentCost
+    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.evaluation.protocol import LatentState
+    from wag_plan.model.normalization import NormStats
+
+    enc = PoseSlotEncoder()
+    a = torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 0, 0]])
+    b = torch.tensor([[110.0, 120.0, 300.0, 262.0, 0.5, 0, 0]])
+    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4, slot_mean=tuple(np.random.default_rng(0).normal(size=512)),
+                      slot_std=0.37)
+    cfg = SimpleNamespace(history_len=3, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
+    model = EncoderPredictorModel(enc, SimpleNamespace(config=cfg), stats, torch.device("cpu"))
+    sa, sb = (stats.normalize_slots(enc.slots_from_poses(p)) for p in (a, b))
+    cost = LatentCost(LatentCostConfig(proprio_weight=0.0), slot_scale=model.slot_cost_scale)
+    zeros = torch.zeros(1, 4)
+    expected = (10 ** 2 + 12 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(0.1)) ** 2
+    assert float(cost(LatentState(sa, zeros), LatentState(sb, zeros))) == pytest.approx(expected, rel=1e-4)
+    # The slot encoders keep the protocol's plain MSE.
+    slot_model = EncoderPredictorModel(SimpleNamespace(n_slots=4, slot_dim=128), SimpleNamespace(config=cfg),
+                                       stats, torch.device("cpu"))
+    assert slot_model.slot_cost_scale == 1.0
+    with pytest.raises(ValueError, match="slot_scale"):
+        LatentCost(slot_scale=0.0)

@@ -122,6 +122,9 @@ class PoseSlotEncoder(nn.Module):
 
     kind = POSE_KIND
     n_slots = N_SLOTS
+    # The squared distance between two frames' slots is their pose error in units of the success
+    # thresholds (module doc): the latent cost reads the slot term in that metric (costs.LatentCost).
+    metric_slots = True
 
     def __init__(self, config: PoseEncoderConfig = PoseEncoderConfig()) -> None:
         super().__init__()

@@ -25,9 +25,11 @@ SLOT_NAMES: tuple[str, ...] = ("background", "goal_zone", "block", "agent")
 class ObjectEncoder(Protocol):
     """Maps observations to ``n_slots`` object tokens of ``slot_dim`` each."""
 
-    kind: str          # checkpoint kind: "slot_encoder" or "state_encoder"
+    kind: str          # checkpoint kind: "pose_encoder", "slot_encoder" or "state_encoder"
     n_slots: int
     slot_dim: int
+    # Optional (absent = False): the squared distance between two frames' slots is a pose distance in
+    # units of the success thresholds (the pose encoder), so the latent cost reads it as it is.
 
     def encode(self, pixels: np.ndarray | torch.Tensor | None = None,
                state: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:

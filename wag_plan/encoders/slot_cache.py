@@ -99,6 +99,13 @@ def encode_dataset(data_dir: str | Path, encoder: ObjectEncoder, batch_size: int
     """Encode both splits into ``DIR/slots/<hash>/`` (skipping completed splits); returns that folder."""
     data_dir = Path(data_dir)
     fingerprint = dataset_fingerprint(data_dir)
+    size = getattr(getattr(encoder, "config", None), "image_size", None)
+    for split_name in SPLITS:  # before anything is written: a wrong size would fail at the first batch
+        frames = FrameSplit(data_dir, split_name).size
+        if size is not None and frames != size:
+            raise ValueError(f"{data_dir}/{split_name} holds {frames} px frames but the encoder reads {size} px: "
+                             f"train an encoder on this dataset (`wag-plan train-encoder --data {data_dir}`) "
+                             f"or collect one at {size} px (`wag-plan collect --render-size {size}`)")
     h = encoder.encoder_hash()
     root = cache_dir(data_dir, h)
     if (root / "meta.json").is_file():

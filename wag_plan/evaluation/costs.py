@@ -12,14 +12,20 @@ from wag_plan.evaluation.protocol import LatentState
 
 
 class LatentCost:
-    """``slot_weight * MSE(slots) + proprio_weight * MSE(proprio)`` of one step against the goal.
+    """``slot_weight * slot_scale * MSE(slots) + proprio_weight * MSE(proprio)`` of one step against the goal.
 
     Slots are compared position by position: every encoder of this project keeps a
     fixed slot order, so no per-candidate matching is needed (C-JEPA's Hungarian step).
+    ``slot_scale`` comes from the model, not the user: 1 for the slot encoders, and for an encoder
+    whose slots are a pose metric (the pose encoder) the factor that makes the slot term the squared
+    pose error in units of the success thresholds (``EncoderPredictorModel.slot_cost_scale``).
     """
 
-    def __init__(self, config: LatentCostConfig = LatentCostConfig()) -> None:
+    def __init__(self, config: LatentCostConfig = LatentCostConfig(), slot_scale: float = 1.0) -> None:
+        if not slot_scale > 0:
+            raise ValueError(f"slot_scale must be > 0, got {slot_scale}")
         self.config = config
+        self.slot_scale = float(slot_scale)
 
     def check_slots(self, n_slots: int) -> None:
         """Refuses per-slot weights that do not name every slot of the model, before any planning."""
@@ -38,7 +44,7 @@ class LatentCost:
             weights = per_slot.new_tensor(self.config.slot_weights)
             slot = (per_slot * weights).sum(dim=-1) / len(self.config.slot_weights)
         proprio = (predicted.proprio - goal.proprio).square().mean(dim=-1)
-        return self.config.slot_weight * slot + self.config.proprio_weight * proprio
+        return self.config.slot_weight * self.slot_scale * slot + self.config.proprio_weight * proprio
 
     def of_encoded(self, encoded: LatentState, goal: LatentState) -> Tensor:
         """The cost of ENCODED frames (not predictions) against the goal, (B,); the latent cost reads

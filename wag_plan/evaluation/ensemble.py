@@ -85,6 +85,11 @@ class EnsembleModel:
         self.device, self.history_len, self.frameskip = first.device, first.history_len, first.frameskip
         self.action_dim, self.observes_state = first.action_dim, first.observes_state
 
+    @property
+    def slot_cost_scale(self) -> float:
+        """The members share one encoder and its normalisation (checked above): the first's scale."""
+        return self.first.slot_cost_scale
+
     def __len__(self) -> int:
         return len(self.members)
 

@@ -67,6 +67,22 @@ class EncoderPredictorModel:
             raise ValueError(f"encoder gives {encoder.n_slots} x {encoder.slot_dim} slots, the predictor "
                              f"expects {cfg.n_slots} x {cfg.slot_dim}")
 
+    @property
+    def slot_cost_scale(self) -> float:
+        """The factor that turns the MSE of normalised slots into the squared distance of the raw
+        slots, for an encoder whose raw slot distance is a pose metric (``metric_slots``), else 1.
+
+        Why: the normalised MSE averages over every slot dimension and divides by the data's spread,
+        which leaves the pose term small beside the z-scored proprio's, whose velocity (which the
+        success criterion ignores) then dominates the cost: with the pose encoder the protocol's
+        weights rank an episode's states against the state cost at Spearman 0.67, the pose metric
+        at 0.98 (README, Object encoder).
+        """
+        if not getattr(self.encoder, "metric_slots", False):
+            return 1.0
+        cfg = self.predictor.config
+        return float(cfg.n_slots * cfg.slot_dim * self.stats.slot_std ** 2)
+
     # --- observations -> latents -------------------------------------------------------------
     def encode(self, pixels: np.ndarray, proprio: np.ndarray, state: np.ndarray | None = None) -> LatentState:
         """pixels (B, T, H, W, 3) uint8, proprio (B, T, 4), state (B, T, 7) | None -> slots (B, T, S, D)."""
@@ -160,7 +176,9 @@ def load_predictor_for(path: Path, model: str, encoder: Any, device: torch.devic
     if loaded.encoder_hash != encoder.encoder_hash():
         raise ValueError(f"mismatched checkpoint: {path} was trained on the slots of encoder {loaded.encoder_hash}, "
                          f"but the checkpoint's {ENCODER_FILE} is encoder {encoder.encoder_hash()}; its latents "
-                         "would be another space's")
+                         "would be another space's: encode the dataset with this encoder (`wag-plan encode --data "
+                         "DATA --checkpoint ENCODER`) and train the predictor on that cache (`wag-plan train "
+                         "--data DATA --slots-hash HASH`), or put the encoder it was trained with beside it")
     return loaded
 
 

@@ -245,8 +245,14 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
         digests[PROPOSAL_FILE] = file_digest(root / PROPOSAL_FILE)
         if proposal.policy.config.horizon_conditioned:
             header.update(proposal_query=dataclasses.asdict(opts.proposal_query))
-    latent_cost = LatentCost(opts.cost)
+    slot_scale = float(getattr(model, "slot_cost_scale", 1.0))
+    latent_cost = LatentCost(opts.cost, slot_scale=slot_scale)
     latent_cost.check_slots(model.predictor.config.n_slots)
+    if slot_scale != 1.0:  # recorded only where it applies: older results keep their fingerprint
+        header["cost"] = {**header["cost"], "slot_scale": slot_scale,
+                          "slot_scale_note": "the encoder's slots are a pose metric: the slot term is the squared "
+                                             "pose error in success-threshold units (n_slots * slot_dim * slot_std^2 "
+                                             "times the normalised slots' MSE)"}
     if opts.cost.space == "pose":
         latent_cost = _pose_cost(opts, model, device, true_dynamics)
         digests[POSE_READOUT_FILE] = file_digest(root / POSE_READOUT_FILE)
