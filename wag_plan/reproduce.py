@@ -70,12 +70,14 @@ class ReproduceConfig:
     episodes: int = 2000
     val_episodes: int = 150
     episode_steps: int = 200
-    # The pose encoder: its slots locate the block to ~2 px / 0.02 rad against the Slot Attention
-    # encoder's 15 px / 0.22 rad, and their distance ranks pose moves, rotations included (README,
-    # Object encoder). Its 12,000-step schedule ends in ~12 minutes on 2 cores; 20 is the cap.
-    # (--encoder-kind supervised --encoder-minutes 40 was the previous pipeline.)
-    encoder_kind: str = "pose"
-    encoder_minutes: float = 20.0
+    # The shipped recipe. `--encoder-kind pose --encoder-minutes 20` (its 12,000 steps end in ~12 min)
+    # wins every encoder measurement, but its pipeline is not measured to plan better yet: WaG + CEM
+    # 26.0% with a predictor cut at 8 of 12 epochs (docs/EXPERIMENTS.md, "The pose encoder").
+    # A fresh 60-minute run (runs/reproduce_v6) reached decoder fg-ARI 0.909 (0.899 here) but its last
+    # weights held the agent less reliably (order 0.94), and every planner did worse with it (WaG + CEM
+    # 21.3% vs 26.7%; README, Object encoder).
+    encoder_kind: str = "supervised"
+    encoder_minutes: float = 40.0
     # The latest encoder weights: the best attention-mask score (the selection of earlier versions)
     # picked weights whose slots found the block within 24.4 px against the last weights' 17.0 px; the
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
