@@ -195,13 +195,13 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
 
 
 def test_spearman_is_the_rank_correlation():
-    from wag_plan.evaluation.exploitation import _spearman
+    from wag_plan.encoders.ruler import spearman
 
     a = np.array([0.3, 1.7, -2.0, 5.0, 0.9])
-    assert _spearman(a, a ** 3) == pytest.approx(1.0)  # monotone: ranks agree
-    assert _spearman(a, -np.exp(a)) == pytest.approx(-1.0)
+    assert spearman(a, a ** 3) == pytest.approx(1.0)  # monotone: ranks agree
+    assert spearman(a, -np.exp(a)) == pytest.approx(-1.0)
     # ranks (1, 3, 0, 4, 2) against (0, 1, 2, 3, 4): sum(d^2) = 1 + 4 + 4 + 1 + 4 = 14, so 1 - 6 * 14 / (5 * 24) = 0.3
-    assert _spearman(a, np.arange(5.0)) == pytest.approx(0.3)
+    assert spearman(a, np.arange(5.0)) == pytest.approx(0.3)
 
 
 class _RecordedActionsAgent:

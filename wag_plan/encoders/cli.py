@@ -47,10 +47,8 @@ def _train(args: argparse.Namespace) -> int:
 def _train_pose(args: argparse.Namespace) -> int:
     from wag_plan.encoders.pose_encoder import PoseEncoderConfig
     from wag_plan.encoders.pose_training import PoseTrainConfig, train_pose_encoder
-    cfg = PoseTrainConfig(seed=args.seed)
-    for flag, field in (("steps", "steps"), ("batch_size", "batch_size"), ("val_every", "val_every")):
-        if getattr(args, flag):
-            cfg = replace(cfg, **{field: getattr(args, flag)})
+    given = {name: getattr(args, name) for name in ("steps", "batch_size", "val_every") if getattr(args, name)}
+    cfg = PoseTrainConfig(seed=args.seed, **given)
     info = train_pose_encoder(args.out, args.data, minutes=args.minutes, cfg=cfg,
                               model_cfg=PoseEncoderConfig(image_size=args.image_size), resume=args.resume,
                               device=args.device, keep=args.keep)

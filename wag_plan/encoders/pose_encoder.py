@@ -28,7 +28,6 @@ metrics of the slot encoders and shown in videos.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -268,9 +267,3 @@ def _config_dict(config: PoseEncoderConfig) -> dict[str, Any]:
     d = asdict(config)
     d["dilations"] = list(config.dilations)  # JSON- and weights_only-friendly
     return d
-
-
-def angle_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Absolute wrapped angle difference, in [0, pi]."""
-    d = torch.remainder(a - b + math.pi, 2 * math.pi) - math.pi
-    return d.abs()

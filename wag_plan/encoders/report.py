@@ -94,7 +94,8 @@ def _pose_report(encoder: PoseSlotEncoder, data_dir: str | Path | None, n_frames
     slots = torch.as_tensor(_encode(encoder, pixels))
     recon, dec = encoder.decode(slots)
     res: dict[str, Any] = decomposition_metrics(masks, dec.numpy())
-    res.update({f"pose_{k}": v for k, v in pose_errors(encoder.poses(pixels).numpy(), states).items()})
+    # The slots hold the poses the encoder read: no second pass over the frames.
+    res.update({f"pose_{k}": v for k, v in pose_errors(encoder.poses_from_slots(slots).numpy(), states).items()})
     if readout_frames > 0:
         if data_dir is None:
             raise ValueError("--readout-frames needs --data (the readout is fitted on the train split)")

@@ -30,7 +30,7 @@ _LO, _HI = 40.0, 472.0  # moved poses stay inside the arena
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Rank correlation of two 1-d arrays of continuous values."""
+    """Rank correlation of two 1-d arrays of continuous values (ties broken by order)."""
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
 
