@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from wag_plan.cli import main
+from wag_plan.evaluation.video import PANEL, strip_steps
 from wag_plan.evaluation.testing import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
@@ -49,6 +50,12 @@ def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
     cap = cv2.VideoCapture(str(videos[0]))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == first["records"][0]["steps"] + 1
     cap.release()
+    # Beside it the frame strip: one row (no decoder), one column per shown step, distinct frames.
+    strip = cv2.imread(str(videos[0].with_suffix(".png")))
+    steps = strip_steps(first["records"][0]["steps"] + 1)
+    assert strip.shape == (PANEL, len(steps) * PANEL, 3) and len(steps) == min(8, first["records"][0]["steps"] + 1)
+    columns = [strip[:, k * PANEL:(k + 1) * PANEL] for k in range(len(steps))]
+    assert all(not np.array_equal(a, b) for a, b in zip(columns, columns[1:]))
 
     # Resume: seed 0 is reused, seed 1 computed; results.json covers both.
     assert main(["evaluate", "--seeds", "0", "1", "--checkpoint", str(checkpoint), "--out", str(out), *FAST]) == 0
@@ -153,13 +160,17 @@ def test_video_with_a_decoder_shows_the_prediction_panel(dataset, checkpoint, tm
     cap = cv2.VideoCapture(str(video))
     assert cap.get(cv2.CAP_PROP_FRAME_WIDTH) == 2 * cap.get(cv2.CAP_PROP_FRAME_HEIGHT)  # observed | predicted
     cap.release()
+    strip = cv2.imread(str(video.with_suffix(".png")))  # observed over imagined, one column per shown step
+    n_frames = res["records"][0]["steps"] + 1
+    assert strip.shape == (2 * PANEL, len(strip_steps(n_frames)) * PANEL, 3)
+    assert not np.array_equal(strip[:PANEL], strip[PANEL:])
 
 
 def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, checkpoint, tmp_path, capsys):
     from envs import PushTEnv
     from envs.geometry import goal_errors
     from wag_plan.evaluation.episodes import build_episodes, load_bundle, observation_state
-    from wag_plan.evaluation.exploitation import recorded_relative_actions
+    from wag_plan.lab.exploitation import recorded_relative_actions
 
     # The recorded actions it scores are the ones that lead from each start to its goal.
     bundle = load_bundle(checkpoint / "episodes.npz")
@@ -223,8 +234,7 @@ def test_exploitation_probe_scores_the_chosen_plan_and_executes_it_in_the_rankin
     a mix-up of normalisation, episode order or candidate layout would fail here."""
     from wag_plan.evaluation.config import ProtocolConfig
     from wag_plan.evaluation.episodes import build_episodes, load_bundle
-    from wag_plan.evaluation.exploitation import (CandidateRanking, ExploitationProbe,
-                                                  recorded_relative_actions)
+    from wag_plan.lab.exploitation import CandidateRanking, ExploitationProbe, recorded_relative_actions
     from wag_plan.evaluation.loop import run_seed
     from wag_plan.evaluation.runner import EvaluateOptions, build_agent
 
@@ -260,3 +270,9 @@ def test_within_budget_reaches_the_cost_and_the_results(checkpoint, tmp_path):
     plain = tmp_path / "plain"
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(plain), *FAST]) == 0
     assert "within_budget" not in json.loads((plain / "results.json").read_text())["cost"]  # old fingerprints
+
+
+def test_strip_steps_spread_over_the_episode():
+    assert strip_steps(51) == [0, 7, 14, 21, 29, 36, 43, 50]
+    assert strip_steps(3) == [0, 1, 2]  # a short episode shows each frame once
+    assert strip_steps(1) == [0]

@@ -84,7 +84,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
     p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
-    p.add_argument("--video", type=Path, default=None, help="write mp4s of the first episodes of the first seed here")
+    p.add_argument("--video", type=Path, default=None, help="write an mp4 and a PNG frame strip (observed over imagined, 8 steps) of each of "
+                        "the first episodes of the first seed here")
     p.add_argument("--video-episodes", type=int, default=4)
     p.add_argument("--record", type=Path, default=None,
                    help="replay every executed episode into a dataset in this directory (one in ten to its val "

@@ -23,12 +23,14 @@ import torch
 
 from envs import PushTRenderer
 from envs.geometry import AGENT_RADIUS, WORLD_SIZE, t_polygons
+from wag_plan.atomic_io import write_png_atomic
 from wag_plan.evaluation.agents import clip_to_action_space
 from wag_plan.evaluation.config import ProtocolConfig
 from wag_plan.evaluation.loop import SeedOutcome, build_request
 
 PANEL = 256
 FPS = 10
+STRIP_COLUMNS = 8  # steps shown by an episode's PNG frame strip
 _SLOT_COLOURS = [(128, 128, 128), (60, 180, 75), (0, 130, 200), (230, 25, 75)]  # BGR-agnostic distinct colours
 
 
@@ -134,50 +136,68 @@ def check_video_writable(out_dir: Path) -> None:
                          "--video out")
 
 
+def _panels_at(t: int, tr: Any, ep: Any, views: dict[str, Any] | None, protocol: ProtocolConfig) -> list[np.ndarray]:
+    """The panels of env step ``t``: the observed frame with the goal overlay, and (with a decoder)
+    the decoded prediction shown at that step; each (PANEL, PANEL, 3) RGB uint8."""
+    left = _upscale(tr.pixels[t]).copy()
+    _draw_goal(left, ep.goal_state)
+    if views is not None:
+        _draw_graph(left, _centroids(views["observed_masks"][t]), views["observed_graph"][t])
+    _label(left, f"step {t}/{protocol.budget_steps}")
+    if tr.success_step is not None and t >= tr.success_step:
+        cv2.rectangle(left, (0, 0), (PANEL - 1, PANEL - 1), (0, 200, 0), 4)
+        _label(left, f"success at step {tr.success_step}", 30, (0, 140, 0))
+    if views is None or "predicted_frames" not in views:
+        return [left]
+    at = _prediction_at(tr, t, protocol.frameskip)
+    if at is None:
+        right = _upscale(views["observed_frames"][t]).copy()
+        cen, nbr, text = _centroids(views["observed_masks"][t]), views["observed_graph"][t], "decoded obs"
+    else:
+        j, k = at
+        right = _upscale(views["predicted_frames"][j][k]).copy()
+        cen = _centroids(views["predicted_masks"][j][k])
+        nbr, text = views["predicted_graph"][j][k], f"predicted (plan {j}, step {k + 1})"
+    _draw_graph(right, cen, nbr)
+    _label(right, text)
+    return [left, right]
+
+
+def strip_steps(n_frames: int, columns: int = STRIP_COLUMNS) -> list[int]:
+    """The env steps a frame strip shows: ``columns`` (fewer for a short episode) spread evenly over
+    the ``n_frames`` observed frames, the first and the last included."""
+    return sorted({int(round(v)) for v in np.linspace(0, n_frames - 1, min(columns, n_frames))})
+
+
+def frame_strip(tr: Any, ep: Any, views: dict[str, Any] | None, protocol: ProtocolConfig,
+                columns: int = STRIP_COLUMNS) -> np.ndarray:
+    """(rows * PANEL, n_columns * PANEL, 3) RGB: one column per step of :func:`strip_steps`, the
+    video's panels stacked (top: observed with the goal; bottom, with a decoder: imagined)."""
+    cells = [np.concatenate(_panels_at(t, tr, ep, views, protocol), axis=0) for t in strip_steps(len(tr.pixels), columns)]
+    return np.concatenate(cells, axis=1)
+
+
 def write_videos(out_dir: Path, outcome: SeedOutcome, agent: Any, protocol: ProtocolConfig, n_episodes: int,
                  render_size: int, with_target: bool = True) -> list[Path]:
     """One mp4 (OpenCV 'mp4v') per episode for the first ``n_episodes`` of ``outcome``, each written
-    to a hidden partial file and renamed when complete, so a crash leaves no truncated video."""
+    to a hidden partial file and renamed when complete, so a crash leaves no truncated video; beside
+    each, a PNG frame strip of the same panels (:func:`frame_strip`). Returns the mp4 paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for i in range(min(n_episodes, len(outcome.traces))):
         tr, ep = outcome.traces[i], outcome.episodes[i]
         views = _model_views(agent, outcome, i, protocol, render_size, with_target)
-        two = views is not None and "predicted_frames" in views
+        n_panels = len(_panels_at(0, tr, ep, views, protocol))
         path = out_dir / f"seed{ep.seed}_episode{ep.index:03d}.mp4"
         partial = path.with_name(f".{path.stem}.partial.mp4")  # OpenCV picks the container by the suffix
-        writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
-                                 (PANEL * (2 if two else 1), PANEL))
+        writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (PANEL * n_panels, PANEL))
         if not writer.isOpened():
             raise ValueError(f"OpenCV cannot write {partial} with the mp4v codec")
         complete = False
         try:
-            for t, pixels in enumerate(tr.pixels):
-                left = _upscale(pixels).copy()
-                _draw_goal(left, ep.goal_state)
-                if views is not None:
-                    _draw_graph(left, _centroids(views["observed_masks"][t]), views["observed_graph"][t])
-                done = tr.success_step is not None and t >= tr.success_step
-                _label(left, f"step {t}/{protocol.budget_steps}")
-                if done:
-                    cv2.rectangle(left, (0, 0), (PANEL - 1, PANEL - 1), (0, 200, 0), 4)
-                    _label(left, f"success at step {tr.success_step}", 30, (0, 140, 0))
-                panels = [left]
-                if two:
-                    at = _prediction_at(tr, t, protocol.frameskip)
-                    if at is None:
-                        right = _upscale(views["observed_frames"][t]).copy()
-                        cen, nbr, text = _centroids(views["observed_masks"][t]), views["observed_graph"][t], "decoded obs"
-                    else:
-                        j, k = at
-                        right = _upscale(views["predicted_frames"][j][k]).copy()
-                        cen = _centroids(views["predicted_masks"][j][k])
-                        nbr, text = views["predicted_graph"][j][k], f"predicted (plan {j}, step {k + 1})"
-                    _draw_graph(right, cen, nbr)
-                    _label(right, text)
-                    panels.append(right)
-                frame = np.concatenate(panels, axis=1)
+            for t in range(len(tr.pixels)):
+                frame = np.concatenate(_panels_at(t, tr, ep, views, protocol), axis=1)
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             complete = True
         finally:
@@ -185,5 +205,6 @@ def write_videos(out_dir: Path, outcome: SeedOutcome, agent: Any, protocol: Prot
             if not complete:
                 partial.unlink(missing_ok=True)
         partial.replace(path)
+        write_png_atomic(path.with_suffix(".png"), cv2.cvtColor(frame_strip(tr, ep, views, protocol), cv2.COLOR_RGB2BGR))
         paths.append(path)
     return paths
