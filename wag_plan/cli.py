@@ -20,10 +20,10 @@ COMMAND_MODULES: tuple[str, ...] = (
     "wag_plan.proposal.training",
     "wag_plan.proposal.label_command",
     "wag_plan.evaluation.cli",
-    "wag_plan.evaluation.exploitation",
-    "wag_plan.evaluation.cost_trace",
+    "wag_plan.lab.exploitation",
+    "wag_plan.lab.cost_trace",
     "wag_plan.evaluation.compare",
-    "wag_plan.evaluation.pose_fit",
+    "wag_plan.lab.pose_fit",
     "wag_plan.reproduce",
     "wag_plan.aggregate",
 )

@@ -19,7 +19,7 @@ from torch import Tensor
 from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW
 from planners import ActionBounds
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
-from wag_plan.evaluation.cost_trace import CostTrace
+from wag_plan.evaluation.cost_history import CostTrace
 from wag_plan.evaluation.costs import LatentCost, blocks_in_budget
 from wag_plan.evaluation.planning import bounded
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
