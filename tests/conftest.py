@@ -1,4 +1,9 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures shared by the test modules.
+
+The test fixtures' modules (tests/helpers_*.py) import as top-level modules: tests/ has no
+__init__.py, so pytest's default (prepend) import mode puts tests/ on sys.path; nothing in
+wag_plan imports them.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 
 
 @pytest.fixture

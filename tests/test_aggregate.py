@@ -1,4 +1,4 @@
-"""`wag-plan aggregate`: rounds of record, encode, fine-tune, assemble on a tiny checkpoint."""
+"""`wag-plan lab aggregate`: rounds of record, encode, fine-tune, assemble on a tiny checkpoint."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 
 from wag_plan.aggregate import AggregateConfig, aggregate_stages
 from wag_plan.cli import main
-from wag_plan.evaluation.testing import encoded_scripted_checkpoint
+from helpers_eval import encoded_scripted_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -28,7 +28,7 @@ def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, 
 
 
 def _command(data: Path, ckpt: Path, out: Path, rounds: int = 2) -> list[str]:
-    return ["aggregate", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(out), "--rounds", str(rounds),
+    return ["lab", "aggregate", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(out), "--rounds", str(rounds),
             "--seeds-per-round", "1", "--episodes-per-seed", "3", "--samples", "8", "--iterations", "2",
             "--epochs-per-round", "1", "--batch-size", "8", "--extra-repeat", "2", "--eval-seeds", "0",
             "--device", "cpu", "--threads", "1"]
@@ -67,7 +67,7 @@ def test_rounds_fine_tune_on_every_recorded_set_so_far_and_resume(trained_checkp
     assert (out / "ckpt_r2" / "wag.pt").read_bytes() == before
     # Each round's checkpoint says how its predictor was made, not what the starting one's provenance says.
     provenance = json.loads((out / "ckpt_r2" / "provenance.json").read_text())
-    assert provenance["made_by"] == "wag-plan aggregate" and provenance["round"] == 2
+    assert provenance["made_by"] == "wag-plan lab aggregate" and provenance["round"] == 2
     assert set(provenance["stages"]) == {"export", *(f"{s}-r{k}" for s in ("record", "encode", "train", "assemble")
                                                      for k in (1, 2))}
     assert provenance["predictor"]["training_log"]["data"]["init_from"] == str(out / "ft_r1" / "best.pt")

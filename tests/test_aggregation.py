@@ -18,8 +18,8 @@ from wag_plan.cli import main
 from wag_plan.data.format import open_split
 from wag_plan.data.record import ExecutedEpisode, record_dataset
 from wag_plan.data.windows import window_starts
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-from wag_plan.evaluation.testing import write_tiny_checkpoint
+from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
+from helpers_eval import write_tiny_checkpoint
 from wag_plan.model import WagConfig
 from wag_plan.model.normalization import NormStats
 from wag_plan.training.config import TrainConfig

@@ -11,7 +11,7 @@ import pytest
 
 from wag_plan.cli import main
 from wag_plan.evaluation.video import PANEL, strip_steps
-from wag_plan.evaluation.testing import write_tiny_checkpoint
+from helpers_eval import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
         "--threads", "1", "--no-progress"]
@@ -41,7 +41,7 @@ def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
     assert len(trace["0"]["best"]) == 2 and all(np.isfinite(trace["0"]["elite_mean"]))
     assert trace["0"]["best"][-1] <= trace["0"]["elite_mean"][-1]
     png = tmp_path / "costs.png"
-    assert main(["plot-costs", str(out / "results.json"), "--out", str(png)]) == 0
+    assert main(["lab", "plot-costs", str(out / "results.json"), "--out", str(png)]) == 0
     assert cv2.imread(str(png)) is not None and "cost curves" in capsys.readouterr().out
 
     # The video: observed | decoded-prediction panels only with a decoder; the state encoder has none.
@@ -185,7 +185,7 @@ def test_check_exploitation_scores_the_chosen_and_the_recorded_actions(dataset, 
         assert pos < 2.0 and ang < 0.02
 
     out = tmp_path / "exploit.json"
-    assert main(["check-exploitation", "--checkpoint", str(checkpoint), "--seed", "0", "--episodes", "3",
+    assert main(["lab", "check-exploitation", "--checkpoint", str(checkpoint), "--seed", "0", "--episodes", "3",
                  "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "4",
                  "--json", str(out)]) == 0
     result = json.loads(out.read_text())

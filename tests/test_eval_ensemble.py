@@ -19,7 +19,7 @@ from wag_plan.evaluation.ensemble import EnsembleModel, load_ensemble
 from wag_plan.evaluation.latent_model import EncoderPredictorModel, load_latent_model
 from wag_plan.evaluation.protocol import LatentState
 from wag_plan.evaluation.runner import EvaluateOptions
-from wag_plan.evaluation.testing import write_tiny_checkpoint
+from helpers_eval import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
         "--threads", "1", "--no-progress"]

@@ -9,7 +9,7 @@ import pytest
 
 from wag_plan.evaluation.episodes import (build_episodes, episode_and_step, export_bundle, load_bundle,
                                           sample_start_rows, valid_start_rows)
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 
 OFFSET = 25
 

@@ -13,8 +13,8 @@ from wag_plan.evaluation.episodes import build_episodes, export_bundle, load_bun
 from wag_plan.evaluation.loop import run_seed
 from wag_plan.evaluation.planning import make_planner
 from wag_plan.evaluation.protocol import LatentState
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-from wag_plan.evaluation.testing import KinematicStubModel
+from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
+from helpers_eval import KinematicStubModel
 
 PROTOCOL = ProtocolConfig()
 

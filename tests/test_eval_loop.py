@@ -16,7 +16,7 @@ from wag_plan.evaluation.oracle import OracleAgent, SimulatorPool
 from wag_plan.evaluation.config import OracleCostConfig
 from wag_plan.evaluation.planning import make_planner
 from wag_plan.evaluation.protocol import PlanningLeakError, PlanRequest, PrivilegedPlanRequest
-from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 
 PROTOCOL = ProtocolConfig()
 

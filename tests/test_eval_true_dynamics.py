@@ -100,8 +100,8 @@ def test_the_latent_oracle_refuses_what_it_cannot_do(tmp_path: Path, capsys) -> 
 
 
 def test_the_latent_oracle_refuses_a_state_encoder(tmp_path: Path, capsys) -> None:
-    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-    from wag_plan.evaluation.testing import write_tiny_checkpoint
+    from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
+    from helpers_eval import write_tiny_checkpoint
 
     data = write_scripted_dataset(tmp_path / "data", ScriptedPushConfig(n_train_episodes=2, n_val_episodes=2,
                                                                         episode_length=60))

@@ -1,4 +1,4 @@
-"""The learned pose cost: its arithmetic, `wag-plan fit-pose-readout`, and `evaluate --cost pose`."""
+"""The learned pose cost: its arithmetic, `wag-plan lab fit-pose-readout`, and `evaluate --cost pose`."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from wag_plan.cli import main
 from wag_plan.evaluation.config import LatentCostConfig
 from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, read_pose
 from wag_plan.evaluation.protocol import LatentState
-from wag_plan.evaluation.testing import encoded_scripted_checkpoint, write_tiny_checkpoint
+from helpers_eval import encoded_scripted_checkpoint, write_tiny_checkpoint
 from wag_plan.model import NormStats, WagConfig, build_predictor, checkpoint_dict
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -81,7 +81,7 @@ def test_fit_pose_readout_reads_held_out_frames_and_writes_the_checkpoint_file(
     ckpt.mkdir()
     save_torch_atomic(ckpt / "wag.pt", checkpoint_dict(build_predictor(WagConfig(mlp_width=16, pred_len=5)), stats,
                                                        FAKE_HASH, epoch=0, val_loss=math.nan))
-    args = ["fit-pose-readout", "--checkpoint", str(ckpt), "--data", str(data), "--windows", "64",
+    args = ["lab", "fit-pose-readout", "--checkpoint", str(ckpt), "--data", str(data), "--windows", "64",
             "--val-windows", "32", "--threads", "1"]
     assert main(args) == 0
     assert "summary: pose readouts fitted" in capsys.readouterr().out
@@ -105,7 +105,7 @@ def test_fit_pose_readout_reads_held_out_frames_and_writes_the_checkpoint_file(
 def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tmp_path: Path,
                                                   capsys: pytest.CaptureFixture) -> None:
     data, ckpt = encoded
-    assert main(["fit-pose-readout", "--checkpoint", str(ckpt), "--data", str(data), "--windows", "32",
+    assert main(["lab", "fit-pose-readout", "--checkpoint", str(ckpt), "--data", str(data), "--windows", "32",
                  "--val-windows", "16", "--threads", "1"]) == 0
     out = tmp_path / "res"
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(ckpt), "--cost", "pose", "--out", str(out),
@@ -119,14 +119,14 @@ def test_evaluate_with_the_pose_cost_and_refusals(encoded: tuple[Path, Path], tm
     # check-exploitation scores with the same pose cost, the true final frames of its ranking too
     # (through the encoder readout): its costs are the pose cost's, in state-cost units.
     exploit = tmp_path / "exploit.json"
-    assert main(["check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3", "--cost",
+    assert main(["lab", "check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3", "--cost",
                  "pose", "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "4",
                  "--json", str(exploit)]) == 0
     checked = json.loads(exploit.read_text())
     assert checked["cost"]["space"] == "pose" and checked["records"]
     assert all(np.isfinite(row["encoder_spearman"]) for row in checked["records"])
     latent = tmp_path / "exploit_latent.json"
-    assert main(["check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3",
+    assert main(["lab", "check-exploitation", "--checkpoint", str(ckpt), "--seed", "0", "--episodes", "3",
                  "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "0",
                  "--json", str(latent)]) == 0
     assert json.loads(latent.read_text())["mean_cost"] != checked["mean_cost"]  # another cost was read

@@ -171,8 +171,8 @@ def write_proposal_checkpoint(tmp_path_factory: pytest.TempPathFactory, config: 
                               train_episodes: int = 1) -> tuple[Path, Path]:
     """The evaluation's tiny checkpoint (state encoder, untrained WaG) plus an untrained proposal,
     and the scripted dataset it was made from: (checkpoint, dataset)."""
-    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
-    from wag_plan.evaluation.testing import write_tiny_checkpoint
+    from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
+    from helpers_eval import write_tiny_checkpoint
     from wag_plan.atomic_io import save_torch_atomic
     from wag_plan.model import load_predictor
 
@@ -292,7 +292,7 @@ def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
     from wag_plan.evaluation.config import ProtocolConfig
     from wag_plan.evaluation.costs import LatentCost
     from wag_plan.evaluation.protocol import PlanRequest
-    from wag_plan.evaluation.testing import KinematicStubModel
+    from helpers_eval import KinematicStubModel
 
     seen = []
 

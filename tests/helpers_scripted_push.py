@@ -1,4 +1,4 @@
-"""Scripted-push datasets in the ``docs/FORMATS.md`` layout, for evaluation tests and baselines.
+"""TEST FIXTURE: scripted-push datasets in the ``docs/FORMATS.md`` layout, for the tests.
 
 Not the training collector (that is ``wag-plan collect``): a small, dependency-free
 source of PushT trajectories with purposeful pushes, so that the evaluation
@@ -162,7 +162,7 @@ def write_scripted_dataset(out_dir: str | Path, config: ScriptedPushConfig = Scr
     return out
 
 
-def main() -> None:  # pragma: no cover - manual use: python -m wag_plan.evaluation.synthetic OUT [N_VAL]
+def main() -> None:  # pragma: no cover - manual use: python tests/helpers_scripted_push.py OUT [N_VAL]
     import sys
 
     out = sys.argv[1]

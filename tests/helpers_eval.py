@@ -1,4 +1,4 @@
-"""Test doubles and tiny fixtures for the evaluation (used by tests and smoke runs, never by results).
+"""TEST FIXTURES: test doubles and tiny checkpoints for the evaluation tests (never used by results).
 
 * :class:`KinematicStubModel` - a hand-written LatentWorldModel TEST DOUBLE: slots hold the
   normalised agent and block positions read from the observation state, and its "rollout"
@@ -110,7 +110,7 @@ def encoded_scripted_checkpoint(root: str | Path, train_episodes: int = 2) -> tu
     """(dataset, checkpoint) under ``root``: a scripted dataset of 60-step episodes (2 val), a
     tiny WaG checkpoint on it, and the dataset encoded with its encoder (`wag-plan encode`)."""
     from wag_plan.cli import main
-    from wag_plan.evaluation.synthetic import ScriptedPushConfig, write_scripted_dataset
+    from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 
     root = Path(root)
     data = write_scripted_dataset(root / "data", ScriptedPushConfig(n_train_episodes=train_episodes,
