@@ -1,4 +1,4 @@
-"""DAgger for the proposal policy: `wag-plan label-proposal` and `train-proposal --labels`."""
+"""DAgger for the proposal policy: `wag-plan lab label-proposal` and `train-proposal --labels`."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ COMMON = ["--seeds", "0", "--episodes", "3", "--device", "cpu", "--threads", "1"
 
 
 def _label(checkpoint: Path, out: Path, *extra: str) -> int:
-    return main(["label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
+    return main(["lab", "label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
                  str(checkpoint / "train_episodes.npz"), "--out", str(out), *BUDGET, *COMMON, *extra])
 
 
@@ -83,7 +83,7 @@ def test_labelling_resumes_refuses_other_settings_and_val_problems(checkpoint: P
     assert "resumed" in capsys.readouterr().out and labels_path(out, 0).stat().st_mtime_ns == before
     assert _label(checkpoint, out, "--beta", "0.5") == 2
     assert "other settings" in capsys.readouterr().err
-    assert main(["label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
+    assert main(["lab", "label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
                  str(checkpoint / "episodes.npz"), "--out", str(tmp_path / "val"), *BUDGET, *COMMON]) == 2
     assert "val-split problems" in capsys.readouterr().err
 
@@ -192,24 +192,24 @@ def test_label_fit_scores_policies_and_a_second_teacher_on_the_same_states(check
 
     assert _label(checkpoint, tmp_path / "a") == 0
     # Another teacher budget, the same executed policy: the same states, other labels.
-    assert main(["label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
+    assert main(["lab", "label-proposal", "--checkpoint", str(checkpoint), "--episodes-file",
                  str(checkpoint / "train_episodes.npz"), "--out", str(tmp_path / "b"), "--samples", "4", "--elites",
                  "2", "--iterations", "1", *COMMON]) == 0
     capsys.readouterr()
     a, b = (TeacherLabels.load(labels_path(tmp_path / d, 0)) for d in "ab")
-    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "b"), "--policy",
+    assert main(["lab", "label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "b"), "--policy",
                  str(checkpoint / "proposal.pt")]) == 0
     out = capsys.readouterr().out
     teachers = first_block_errors(b.actions[:, 0], a)
     assert teachers.mean() > 0 and f"first-block MSE {teachers.mean():.4f}" in out
     policy = first_block_errors(policy_first_blocks(load_proposal(checkpoint / "proposal.pt").policy, a), a)
     assert f"proposal.pt: first-block MSE {policy.mean():.4f}" in out
-    assert main(["label-fit", "--labels", str(tmp_path / "a")]) == 2
+    assert main(["lab", "label-fit", "--labels", str(tmp_path / "a")]) == 2
     assert "nothing to compare" in capsys.readouterr().err
-    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--seeds", "5", "--policy",
+    assert main(["lab", "label-fit", "--labels", str(tmp_path / "a"), "--seeds", "5", "--policy",
                  str(checkpoint / "proposal.pt")]) == 2
     assert "not [5]" in capsys.readouterr().err
     # With the teacher executing, later states are other states: refused, not compared row by row.
     assert _label(checkpoint, tmp_path / "c", "--beta", "1") == 0
-    assert main(["label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "c")]) == 2
+    assert main(["lab", "label-fit", "--labels", str(tmp_path / "a"), "--same-states", str(tmp_path / "c")]) == 2
     assert "did not label the same states" in capsys.readouterr().err

@@ -128,5 +128,5 @@ def test_cli_collect_stats_and_errors(tmp_path: Path, capsys: pytest.CaptureFixt
                  "--render-size", "16", "--workers", "1", "--no-progress"]) == 0
     assert main(["data-stats", str(short)]) == 0
     assert "no goal statistics" in capsys.readouterr().out
-    assert main(["expert-eval", "--episodes", "0"]) == 2
+    assert main(["lab", "expert-eval", "--episodes", "0"]) == 2
     assert "episodes >= 1" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""`wag-plan probe-predictor` on a fake dataset: the copy baseline is computed right, and a model
+"""`wag-plan lab probe-predictor` on a fake dataset: the copy baseline is computed right, and a model
 whose rollout ignores the actions is reported as such."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _checkpoint(root: Path, path: Path, cut_actions: bool) -> Path:
 def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -> None:
     root = make_fake_dataset(tmp_path / "data", train_episodes=2, val_episodes=2, length=40)
     out = tmp_path / "probe.json"
-    assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "wag.pt", False)),
+    assert main(["lab", "probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "wag.pt", False)),
                  "--data", str(root), "--windows", "20", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["windows"] == 20 and set(result["tokens"]) == {"background", "goal_zone", "block", "agent",
@@ -60,7 +60,7 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
             assert receiver not in row and set(row) >= {"action"}
             assert abs(sum(row.values()) - 2) < 1e-9 and all(0 <= v <= 1 for v in row.values())
 
-    assert main(["probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "cut.pt", True)),
+    assert main(["lab", "probe-predictor", "--predictor", str(_checkpoint(root, tmp_path / "cut.pt", True)),
                  "--data", str(root), "--windows", "20"]) == 0
     assert "ignore the actions: goal_zone, block, agent, proprio" in capsys.readouterr().out
 

@@ -1,4 +1,4 @@
-"""`wag-plan aggregate`: rounds of data aggregation (DAgger) on a checkpoint's world model.
+"""`wag-plan lab aggregate`: rounds of data aggregation (DAgger) on a checkpoint's world model.
 
 The published CEM exploits the predictor where the expert's data never went: its plans are
 cheaper in the model than the recorded, goal-reaching actions in almost every episode. Each
@@ -191,7 +191,7 @@ def write_round_provenance(cfg: AggregateConfig, checkpoint: Path, out: Path, k:
     stages = {name: entry for name, entry in log.entries.items()
               if name == "export" or _round_of(name) in range(1, k + 1)}
     write_json_atomic(out / f"ckpt_r{k}" / PROVENANCE_FILE, {
-        "made_by": "wag-plan aggregate", "command": command, "round": k, "config": asdict(cfg),
+        "made_by": "wag-plan lab aggregate", "command": command, "round": k, "config": asdict(cfg),
         "base_checkpoint": str(checkpoint), "base_provenance": read_json(checkpoint / PROVENANCE_FILE),
         "stages": stages, "versions": versions(),
         "predictor": {"kind": "wag", "training_log": read_json(out / f"ft_r{k}" / "log.json")},
@@ -229,7 +229,7 @@ def _check_inputs(checkpoint: Path, data: Path, prior_recordings: tuple[str, ...
     for flag, folder in (("--data", data), *(("--prior-recordings", Path(p)) for p in prior_recordings)):
         if flag != "--data" and not (folder / "meta.json").is_file():
             raise FileNotFoundError(f"--prior-recordings {folder} is no recorded dataset (no meta.json): give the "
-                                    "rec_rK folders of an earlier `wag-plan aggregate` run")
+                                    "rec_rK folders of an earlier `wag-plan lab aggregate` run")
         require_slot_cache(folder, str(encoder_hash), flag, "the checkpoint's encoder", str(checkpoint / ENCODER_FILE))
 
 
@@ -255,7 +255,7 @@ def run(cfg: AggregateConfig, checkpoint: Path, data: Path, out: Path, command: 
             print(f"[aggregate] {stage.name}: its dataset and results were written by the last call", flush=True)
             log.record(stage.name, status="finished")
         else:
-            run_stage(stage, log, out, command="aggregate")
+            run_stage(stage, log, out, command="lab aggregate")
         k = _round_of(stage.name)
         if stage.name.startswith("train-r") and k is not None:
             if log.status(f"assemble-r{k}") != "finished":
@@ -327,10 +327,10 @@ def _main(args: argparse.Namespace) -> int:
                               threads=args.threads)
         summary = run(cfg, args.checkpoint, args.data, args.out, ["wag-plan", *sys.argv[1:]])
     except (ValueError, FileNotFoundError, StageSettingsChanged) as err:
-        print(f"wag-plan aggregate: {err}", file=sys.stderr)
+        print(f"wag-plan lab aggregate: {err}", file=sys.stderr)
         return 2
     except StageFailed as err:
-        print(f"wag-plan aggregate: {err}", file=sys.stderr)
+        print(f"wag-plan lab aggregate: {err}", file=sys.stderr)
         return 1
     rates = [r["train_problems_success_rate"] for r in summary["rounds"]]
     final = summary["evaluate"]["mean_success_rate"]

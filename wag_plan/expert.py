@@ -68,7 +68,7 @@ CANDIDATES = _candidate_table()
 
 @dataclass(frozen=True)
 class ExpertConfig:
-    """Expert settings; defaults are the noise-free expert (`expert-eval`)."""
+    """Expert settings; defaults are the noise-free expert (`wag-plan lab expert-eval`)."""
 
     max_step_px: float = 25.0  # per-step PD target offset limit (DINO-WM pace, ~0.2 rel std)
     fine_step_px: float = 10.0  # slower pushes once the pose error is small

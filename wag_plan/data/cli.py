@@ -1,4 +1,4 @@
-"""Sub-commands ``collect``, ``data-stats``, ``expert-eval`` and ``import-zarr``."""
+"""Sub-commands ``collect``, ``import-zarr`` and ``data-stats`` (``lab expert-eval``: wag_plan.lab.expert_eval)."""
 
 from __future__ import annotations
 
@@ -40,18 +40,6 @@ def _stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def _expert_eval(args: argparse.Namespace) -> int:
-    from wag_plan.expert import ExpertConfig, evaluate_expert
-
-    result = evaluate_expert(ExpertConfig(), episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
-    if args.json:
-        write_json_atomic(args.json, result.to_json())
-    print(f"expert (noise-free): success {result.success_rate:.3f} over {result.episodes} episodes, "
-          f"final error {result.mean_final_pos_error:.1f} px / {result.mean_final_angle_error:.3f} rad, "
-          f"{result.mean_steps_to_success:.0f} steps to success")
-    return 0
-
-
 def _import_zarr(args: argparse.Namespace) -> int:
     from wag_plan.data.zarr_import import import_zarr
 
@@ -77,21 +65,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_collect)
 
-    p = subparsers.add_parser("data-stats", help="dataset statistics and a preview mosaic",
-                              description="Counts, contact rate, 25-step goal difficulty, action spread.")
-    p.add_argument("data", help="dataset directory")
-    p.add_argument("--json", help="also write the statistics to this JSON file")
-    p.add_argument("--preview", help="write a PNG mosaic of frames")
-    p.set_defaults(func=_stats)
-
-    p = subparsers.add_parser("expert-eval", help="success rate of the noise-free scripted expert",
-                              description="Run the expert from random starts towards random target poses.")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--json", help="write the result to this JSON file")
-    p.set_defaults(func=_expert_eval)
-
     p = subparsers.add_parser("import-zarr", help="import a Diffusion Policy / LeRobot PushT zarr",
                               description="Re-simulate a PushT zarr's episodes in our world into our format.")
     p.add_argument("zarr", help="path of the .zarr store")
@@ -101,4 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_import_zarr)
 
-
+    p = subparsers.add_parser("data-stats", help="dataset statistics and a preview mosaic",
+                              description="Counts, contact rate, 25-step goal difficulty, action spread.")
+    p.add_argument("data", help="dataset directory")
+    p.add_argument("--json", help="also write the statistics to this JSON file")
+    p.add_argument("--preview", help="write a PNG mosaic of frames")
+    p.set_defaults(func=_stats)

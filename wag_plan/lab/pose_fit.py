@@ -1,4 +1,4 @@
-"""`wag-plan fit-pose-readout`: fit the pose cost's two readouts on a dataset's train split.
+"""`wag-plan lab fit-pose-readout`: fit the pose cost's two readouts on a dataset's train split.
 
 * encoder readout: ``--frames`` random train frames, their cached slots (normalised with the
   predictor's statistics) and z-scored proprio -> their recorded poses;
@@ -107,14 +107,14 @@ def _run(args: argparse.Namespace) -> int:
     apply_threads(args.threads)
     out = args.out or args.checkpoint / POSE_READOUT_FILE
     if out.is_dir():  # found now, not after minutes of fitting
-        print(f"wag-plan fit-pose-readout: --out {out} is a folder; name the file to write (e.g. "
+        print(f"wag-plan lab fit-pose-readout: --out {out} is a folder; name the file to write (e.g. "
               f"{out / POSE_READOUT_FILE})", file=sys.stderr)
         return 2
     try:
         readouts = fit_pose_readouts(args.checkpoint, args.data, args.frames, args.windows, args.val_windows,
                                      args.ridge, args.seed)
     except (ValueError, FileNotFoundError) as err:
-        print(f"wag-plan fit-pose-readout: {err}", file=sys.stderr)
+        print(f"wag-plan lab fit-pose-readout: {err}", file=sys.stderr)
         return 2
     readouts.save(out)
     held = readouts.fit["held_out_by_step"]

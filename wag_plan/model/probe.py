@@ -1,4 +1,4 @@
-"""`wag-plan probe-predictor`: does a trained predictor's rollout follow the actions it is given?
+"""`wag-plan lab probe-predictor`: does a trained predictor's rollout follow the actions it is given?
 
 On held-out windows (T_h history frames, then T_p future frames, all from the
 dataset and its slot cache), the predictor is rolled out twice: with the

@@ -102,7 +102,7 @@ class TeacherLabels:
         with np.load(path, allow_pickle=False) as z:
             missing = [f.name for f in dataclasses.fields(TeacherLabels) if f.name not in z.files]
             if missing:
-                raise ValueError(f"{path}: not a labels file of `wag-plan label-proposal` (missing {missing})")
+                raise ValueError(f"{path}: not a labels file of `wag-plan lab label-proposal` (missing {missing})")
             return TeacherLabels(*(z[f.name] for f in dataclasses.fields(TeacherLabels)))
 
 
@@ -262,7 +262,7 @@ def load_label_dirs(dirs: tuple[Path, ...], encoder_hash: str, stats: NormStats)
     for directory in dirs:
         config_path = Path(directory) / LABELS_CONFIG
         if not config_path.is_file():
-            raise FileNotFoundError(f"{config_path} is missing: --labels takes the --out of `wag-plan label-proposal`")
+            raise FileNotFoundError(f"{config_path} is missing: --labels takes the --out of `wag-plan lab label-proposal`")
         saved = json.loads(config_path.read_text())
         setting = saved.get("setting", {})
         if setting.get("encoder_hash") != encoder_hash:
@@ -293,7 +293,7 @@ def load_label_seeds(directory: Path, seeds: tuple[int, ...] | None = None) -> T
     """The labels of ``seeds`` (default: every seed the directory finished), in that order."""
     config_path = Path(directory) / LABELS_CONFIG
     if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path} is missing: give the --out of `wag-plan label-proposal`")
+        raise FileNotFoundError(f"{config_path} is missing: give the --out of `wag-plan lab label-proposal`")
     done = [int(s) for s in json.loads(config_path.read_text()).get("seeds", {})]
     wanted = done if seeds is None else list(seeds)
     missing = [s for s in wanted if s not in done]

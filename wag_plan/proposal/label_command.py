@@ -1,5 +1,5 @@
-"""``wag-plan label-proposal``: DAgger labels for the proposal policy (see ``proposal.dagger``);
-``wag-plan label-fit``: how far policies, or a second teacher, are from those labels."""
+"""``wag-plan lab label-proposal``: DAgger labels for the proposal policy (see ``proposal.dagger``);
+``wag-plan lab label-fit``: how far policies, or a second teacher, are from those labels."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "--policy's against the labels of --labels, and with --same-states DIR the labels of DIR "
                     "against them, DIR having labelled the same states (the same policy and problems, another "
                     "teacher): how much two teachers disagree.")
-    f.add_argument("--labels", type=Path, required=True, help="a `wag-plan label-proposal --out` directory")
+    f.add_argument("--labels", type=Path, required=True, help="a `wag-plan lab label-proposal --out` directory")
     f.add_argument("--seeds", type=int, nargs="+", default=None, help="its seeds to read (default: all)")
     f.add_argument("--policy", type=Path, nargs="*", default=(), metavar="PROPOSAL_PT",
                    help="proposal checkpoints to score (e.g. checkpoints/pusht/proposal.pt)")

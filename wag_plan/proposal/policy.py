@@ -5,7 +5,7 @@ Trained by regression on the dataset with hindsight goals (the frame
 recorded action blocks between them the target), it proposes the kind of
 purposeful push the data contains. A planner seeded with it searches around
 in-distribution actions, where the world model was trained, instead of
-wherever the model happens to be wrong (see ``wag-plan check-exploitation``),
+wherever the model happens to be wrong (see ``wag-plan lab check-exploitation``),
 as TD-MPC2 seeds its planner with policy samples.
 
 It reads only what the planner is given: the last observed frame's latents and

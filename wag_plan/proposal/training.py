@@ -6,7 +6,7 @@ goal), target = the recorded action blocks between them (z-scored), loss =
 MSE. The best-validation checkpoint is kept (``OUT/best.pt``, what
 ``evaluate`` loads as ``CHECKPOINT/proposal.pt``); ``OUT/last.pt`` resumes.
 
-``--labels DIR`` adds the teacher-labelled states of ``wag-plan label-proposal``
+``--labels DIR`` adds the teacher-labelled states of ``wag-plan lab label-proposal``
 (DAgger, ``proposal.dagger``) to every epoch, ``--labels-repeat`` times each, as
 batches of their own; ``--init-from`` starts from a trained policy's weights.
 ``--extra-data DIR`` adds the windows of recorded episodes (``wag-plan evaluate
@@ -140,7 +140,7 @@ def train_proposal(data_dir: Path, out_dir: Path, cfg: ProposalTrainConfig = Pro
                    extra_data: tuple[Path, ...] = (), extra_repeat: int = 1) -> dict[str, Any]:
     """Train; returns the log header with ``best_val_loss``, ``best_epoch``, ``history``.
 
-    labels: ``wag-plan label-proposal`` output directories mixed into every epoch; init_from: a
+    labels: ``wag-plan lab label-proposal`` output directories mixed into every epoch; init_from: a
     proposal checkpoint (same config, same slot statistics) whose weights the run starts from;
     extra_data: recorded datasets encoded with the same encoder, whose windows (and hindsight
     goals) join the expert's, ``extra_repeat`` times each."""
@@ -305,7 +305,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="train on goals 1..horizon blocks ahead, told which, so that the policy can be "
                         "replanned every block (`evaluate --planner policy --execute-blocks 1`)")
     p.add_argument("--labels", type=Path, nargs="+", default=(), metavar="DIR",
-                   help="teacher-labelled states from `wag-plan label-proposal --out DIR` (DAgger), mixed into "
+                   help="teacher-labelled states from `wag-plan lab label-proposal --out DIR` (DAgger), mixed into "
                         "every epoch")
     p.add_argument("--labels-repeat", type=int, default=d.labels_repeat,
                    help="each --labels state appears this many times per epoch (default %(default)s)")
