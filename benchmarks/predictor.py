@@ -15,7 +15,7 @@ the last frame read out (``final_only``, as the planner's last-step cost asks;
 ``torch.inference_mode`` (``rollout_cpu_ms``: the CPU time it used, all threads,
 which a busy shared machine inflates less than the wall time). The
 ``_bf16`` figures run the same call with bfloat16 weights and inputs
-(``wag-plan evaluate --precision bfloat16``); ``--rollout-only`` measures just the
+(what ``wag-plan evaluate --precision bfloat16`` ran until git f9f5d1d); ``--rollout-only`` measures just the
 rollouts, float32 and bfloat16 interleaved. The load average is recorded beside
 the numbers.
 """

@@ -74,9 +74,6 @@ def test_evaluate_end_to_end_and_resume(checkpoint, tmp_path, capsys):
     assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
                  "--slot-weights", "0", "0", "1", "1", *FAST]) == 2
     assert "another configuration" in capsys.readouterr().err
-    assert main(["evaluate", "--seeds", "0", "--checkpoint", str(checkpoint), "--out", str(out),
-                 "--precision", "bfloat16", *FAST]) == 2  # the precision is part of the result
-    assert "another configuration" in capsys.readouterr().err
 
 
 def test_lower_bounds_need_no_model(checkpoint, tmp_path):

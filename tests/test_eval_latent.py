@@ -154,27 +154,6 @@ def test_the_proposal_trust_region_adds_the_weighted_distance_from_the_proposal(
         LatentCostConfig(proposal_weight=-1.0)
 
 
-def test_bfloat16_rollouts_stay_close_to_float32_and_return_float32():
-    from wag_plan.evaluation.latent_model import EncoderPredictorModel
-    from wag_plan.encoders import StateEncoder
-    from wag_plan.model import NormStats, WagConfig, build_predictor
-
-    torch.manual_seed(0)
-    predictor = build_predictor(WagConfig(pred_len=2)).eval()
-    stats = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4)
-    models = {dt: EncoderPredictorModel(StateEncoder(), predictor, stats, torch.device("cpu"), rollout_dtype=dt)
-              for dt in (torch.float32, torch.bfloat16)}
-    history = LatentState(torch.randn(1, 3, 4, 128), torch.randn(1, 3, 4))
-    actions, candidates = torch.randn(1, 2, 10), torch.randn(16, 5, 10)
-    with torch.inference_mode():
-        full, half = (models[dt].rollout(history, actions, candidates) for dt in (torch.float32, torch.bfloat16))
-    assert half.slots.dtype == torch.float32 and half.slots.shape == full.slots.shape
-    assert float((half.slots - full.slots).abs().max()) < 0.1 * float(full.slots.abs().max())
-    assert next(predictor.parameters()).dtype == torch.float32  # the original predictor is untouched
-    with pytest.raises(ValueError, match="rollout_dtype"):
-        EncoderPredictorModel(StateEncoder(), predictor, stats, torch.device("cpu"), rollout_dtype=torch.float16)
-
-
 class FinalOnlySpy(KinematicStubModel):
     """The stub, recording the ``final_only`` hint of every rollout call."""
 
@@ -274,17 +253,17 @@ class CandidateSpy(KinematicStubModel):
     largest = 0.0
 
     def rollout(self, history, history_actions, candidates, final_only=False):
-        raw = self.denormalize_actions(candidates.detach())  # the gradient planner's have a graph
+        raw = self.denormalize_actions(candidates)
         self.largest = max(self.largest, float(np.abs(raw).max()))
         return super().rollout(history, history_actions, candidates, final_only)
 
 
-@pytest.mark.parametrize("planner", ["cem", "icem", "mppi", "shooting", "cem-grad"])
+@pytest.mark.parametrize("planner", ["cem", "icem", "mppi", "shooting"])
 def test_the_latent_search_stays_inside_the_env_action_space(request_with_state, planner):
     # std 10 in z units (2 in relative actions): unbounded, candidates would reach |a| ~ 6. Bounded,
     # they reach the faces of Box(-1, 1) and stop there, and the plan is executed unclipped.
     model = CandidateSpy()
-    budget = PlannerConfig(num_samples=40, num_elites=4, iterations=2, init_std=10.0, refine_steps=2)
+    budget = PlannerConfig(num_samples=40, num_elites=4, iterations=2, init_std=10.0)
     agent = LatentPlanningAgent(model, lambda seed: make_planner(planner, budget, seed), LatentCost(), PROTOCOL)
     actions = agent.plan(request_with_state, 0)
     assert 1.0 - 1e-5 < model.largest <= 1.0 + 1e-5
@@ -295,23 +274,23 @@ def test_the_latent_search_stays_inside_the_env_action_space(request_with_state,
 
 
 def test_bounded_planners_search_as_before_inside_the_box():
-    """bounded() gives each planner the box (a gradient refinement through its base), keeps a
-    planner's own bounds, and changes nothing for a search that never reaches the box."""
+    """bounded() gives each planner the box, keeps a planner's own bounds, and changes nothing for
+    a search that never reaches the box."""
     from planners import ActionBounds
     from wag_plan.evaluation.planning import bounded
 
     box = ActionBounds(-50.0, 50.0)
-    budget = PlannerConfig(num_samples=30, num_elites=5, iterations=3, init_std=0.1, refine_steps=2)
+    budget = PlannerConfig(num_samples=30, num_elites=5, iterations=3, init_std=0.1)
     init = torch.zeros(2, 4, 3)
 
     def cost(actions):  # smooth, minimum at 0.3: far inside the box
         return (actions - 0.3).square().sum(dim=(-2, -1))
 
-    for name in ("cem", "icem", "mppi", "shooting", "cem-grad"):
+    for name in ("cem", "icem", "mppi", "shooting"):
         planner = bounded(make_planner(name, budget, 7), box)
-        assert (planner.base if name == "cem-grad" else planner).bounds is box
+        assert planner.bounds is box
         free = make_planner(name, budget, 7)
-        assert (free.base if name == "cem-grad" else free).bounds is None
+        assert free.bounds is None
         torch.testing.assert_close(planner.optimize(cost, init, problem_ids=[3, 4]).actions,
                                    free.optimize(cost, init, problem_ids=[3, 4]).actions, rtol=0, atol=0)
     own = ActionBounds(-0.5, 0.5)

@@ -91,7 +91,6 @@ def test_evaluate_with_the_latent_oracle_is_privileged_and_never_uses_the_predic
 
 def test_the_latent_oracle_refuses_what_it_cannot_do(tmp_path: Path, capsys) -> None:
     for extra, message in ((["--planner", "policy"], "--model oracle-latent takes --planner cem-policy"),
-                           (["--planner", "cem-grad"], "not differentiable"),
                            (["--ensemble", str(CHECKPOINT / "wag.pt")], "drop --ensemble")):
         code = main(["evaluate", "--seeds", "0", "--model", "oracle-latent", "--checkpoint", str(CHECKPOINT),
                      "--out", str(tmp_path / "x"), *FAST, *extra])

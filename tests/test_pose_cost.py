@@ -55,7 +55,7 @@ def test_the_pose_cost_is_the_oracles_state_distance_between_read_poses() -> Non
     two = PoseCost(LatentCostConfig(space="pose"), shifted, "cpu")
     assert float(two.of_encoded(same, same)) < 1e-4
     assert float(two(same, same)) == pytest.approx(30 / 20, rel=1e-4)
-    # Differentiable, for the gradient planners.
+    # Differentiable (the planners library's GradientRefinement can read it).
     x = torch.tensor(slots, dtype=torch.float32, requires_grad=True)
     read_pose(x, torch.tensor(proprio, dtype=torch.float32), torch.tensor(_identity_readouts().encoder,
                                                                           dtype=torch.float32)).sum().backward()

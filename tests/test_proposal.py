@@ -225,7 +225,7 @@ def test_a_horizon_conditioned_policy_trains_and_runs_in_a_closed_loop(data_dir:
     assert [r["val_loss"] for r in first["history"]] == [r["val_loss"] for r in again["history"]]
     assert first["history"][-1]["train_loss"] < first["history"][0]["train_loss"]
     assert load_proposal(tmp_path / "hc" / "best.pt").policy.config.horizon_conditioned
-    # In the evaluator: replanned every block, deterministic, the query rule in the results.
+    # In the evaluator: replanned every block, deterministic, the query rule (its built-in default) in the results.
     from wag_plan.atomic_io import save_torch_atomic
     from wag_plan.model import load_predictor
 
@@ -237,9 +237,9 @@ def test_a_horizon_conditioned_policy_trains_and_runs_in_a_closed_loop(data_dir:
                                                                 wag.encoder_hash, epoch=0, val_loss=1.0))
     for run in "ab":
         assert main(["evaluate", "--checkpoint", str(root), "--planner", "policy", "--execute-blocks", "1",
-                     "--late-blocks", "3", "--out", str(tmp_path / run), *FAST]) == 0
+                     "--out", str(tmp_path / run), *FAST]) == 0
     a, b = (json.loads((tmp_path / run / "results.json").read_text()) for run in "ab")
-    assert a["records"] == b["records"] and a["proposal_query"] == {"late_blocks": 3}
+    assert a["records"] == b["records"] and a["proposal_query"] == {"late_blocks": 1}
 
 
 def test_proposal_planners_refuse_a_missing_or_foreign_policy(checkpoint: Path, tmp_path: Path,
@@ -258,24 +258,6 @@ def test_proposal_planners_refuse_a_missing_or_foreign_policy(checkpoint: Path, 
     assert "mismatched checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "policy", "--model", "oracle", *FAST]) == 2
     assert "--planner policy executes the proposal policy without a model" in capsys.readouterr().err
-
-
-def test_gradient_planners_run_deterministically_and_refuse_the_oracle(checkpoint: Path, tmp_path: Path,
-                                                                       capsys: pytest.CaptureFixture) -> None:
-    budget = ["--samples", "8", "--elites", "2", "--iterations", "2", "--refine-steps", "3"]
-    for planner in ("cem-grad", "cem-policy-grad"):
-        for run in "ab":
-            assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", planner, *budget, "--out",
-                         str(tmp_path / f"{planner}-{run}"), *FAST]) == 0
-        a, b = (json.loads((tmp_path / f"{planner}-{r}" / "results.json").read_text()) for r in "ab")
-        assert a["records"] == b["records"]
-        assert a["planner_config"]["refine_steps"] == 3
-        # The refinement's row follows CEM's iterations in the cost trace.
-        trace = a["seeds"][0]["cost_over_iterations"]["0"]
-        assert len(trace["best"]) == 3
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--planner", "cem-grad", "--model", "oracle",
-                 *FAST]) == 2
-    assert "not differentiable" in capsys.readouterr().err
 
 
 def test_the_oracle_can_start_from_the_proposal_policy(checkpoint: Path, tmp_path: Path) -> None:

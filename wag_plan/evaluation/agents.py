@@ -252,10 +252,6 @@ class LatentPlanningAgent:
                 chosen = init
             else:
                 planner = bounded(self.planner_factory(plan_seed(self.seed, plan_index)), self.action_bounds)
-                with torch.inference_mode(False):
-                    # Ordinary copies: a gradient planner differentiates through the rollout, and
-                    # autograd may not save tensors made in inference mode.
-                    history, hist_actions, goal = history.clone(), hist_actions.clone(), goal.clone()
                 blocks = (blocks_in_budget(request.steps_left, proto.frameskip, proto.horizon)
                           if self.cost.config.within_budget else None)
                 cost_fn = self.cost_fn(history, hist_actions, goal, blocks)

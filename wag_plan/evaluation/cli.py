@@ -3,107 +3,99 @@
 from __future__ import annotations
 
 import argparse
+import textwrap
 from pathlib import Path
 
-from wag_plan.evaluation.config import (COST_OVER, COST_SPACES, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES, ROLLOUT_PRECISIONS,
-                                        LatentCostConfig, PlannerConfig, ProposalQueryConfig, ProtocolConfig,
-                                        RuntimeConfig, SLOT_WEIGHTS_HELP, budget_from_flags)
+from wag_plan.evaluation.config import (COST_OVER, COST_SPACES, MODEL_NAMES, ORACLE_PLANNER, PLANNER_NAMES,
+                                        LatentCostConfig, PlannerConfig, ProtocolConfig, RuntimeConfig,
+                                        budget_from_flags)
+from wag_plan.evaluation.removed import add_removed_flags, planner_argument
 
 _DEFAULT_PROTOCOL = ProtocolConfig()
 _DEFAULT_COST = LatentCostConfig()
 _DEFAULT_BUDGET = PlannerConfig()
 
 
+class _NoHyphenBreaks(argparse.HelpFormatter):
+    """Wraps help at spaces only, so that names like cem-policy stay whole."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
+    d = _DEFAULT_PROTOCOL
     p = subparsers.add_parser(
         "evaluate", help="plan on held-out start/goal pairs and report the success rate",
-        description="Evaluate planning success on PushT with the published protocol: per seed, "
-                    f"{_DEFAULT_PROTOCOL.episodes_per_seed} start/goal pairs {_DEFAULT_PROTOCOL.goal_offset} steps "
-                    f"apart, a {_DEFAULT_PROTOCOL.budget_steps}-step budget, success (20 px over agent + block, "
-                    "pi/9) at any step.")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/pusht"),
-                   help="directory with encoder.pt, wag.pt / cjepa.pt and episodes.npz")
-    p.add_argument("--episodes-file", type=Path, default=None, help="episode bundle (default: CHECKPOINT/episodes.npz)")
-    p.add_argument("--episodes", type=int, default=_DEFAULT_PROTOCOL.episodes_per_seed, help="episodes per seed")
-    p.add_argument("--planner", choices=PLANNER_NAMES, default="cem",
-                   help="cem | mppi | icem | shooting (random shooting); cem-policy (CEM started from the "
-                        "checkpoint's proposal policy, std 0.5), icem-policy (iCEM from it) | policy (the "
-                        "proposal policy's actions, no search) | cem-grad, cem-policy-grad (the same, then "
-                        "gradient refinement through the world model); or the model-free lower bounds random "
-                        "(random actions) and noop (zero relative actions)")
-    p.add_argument("--model", choices=MODEL_NAMES, default="wag",
-                   help="wag | cjepa (latent world models) | oracle (the true simulator, privileged) | "
-                        "oracle-latent (the true simulator's frames, encoded and scored with the checkpoint's "
-                        "encoder and latent cost: what a perfect predictor would reach; privileged, slow)")
-    p.add_argument("--samples", type=int, default=None,
-                   help=f"planner samples (default {_DEFAULT_BUDGET.num_samples}; oracle {ORACLE_PLANNER.num_samples})")
-    p.add_argument("--elites", type=int, default=None,
-                   help=f"planner elites (default {_DEFAULT_BUDGET.num_elites}; oracle {ORACLE_PLANNER.num_elites})")
-    p.add_argument("--iterations", type=int, default=None,
-                   help=f"planner iterations (default {_DEFAULT_BUDGET.iterations}; oracle {ORACLE_PLANNER.iterations})")
-    p.add_argument("--init-std", type=float, default=None,
-                   help=f"the planner's initial std over z-scored actions (default {_DEFAULT_BUDGET.init_std}, "
-                        "the published protocol's)")
-    p.add_argument("--refine-steps", type=int, default=None,
-                   help=f"the -grad planners' Adam steps through the model (default {_DEFAULT_BUDGET.refine_steps})")
-    p.add_argument("--refine-lr", type=float, default=None,
-                   help=f"the -grad planners' learning rate (default {_DEFAULT_BUDGET.refine_lr})")
-    p.add_argument("--temperature", type=float, default=None,
-                   help=f"--planner mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature}; "
-                        "smaller = greedier)")
-    p.add_argument("--execute-blocks", type=int, default=None,
-                   help=f"blocks of each plan executed before replanning (default: all {_DEFAULT_PROTOCOL.horizon}, "
-                        "the published protocol; 1 = replan every block, closed loop)")
-    p.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight,
-                   help="weight of the slots' MSE to the goal in the latent cost")
-    p.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight,
-                   help="weight of the z-scored proprio's MSE to the goal in the latent cost")
-    p.add_argument("--slot-weights", type=float, nargs="+", default=None, metavar="W",
-                   help=SLOT_WEIGHTS_HELP)
-    p.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight,
-                   help="with cem-policy(-grad): add this weight x the mean squared distance (z-scored) of a "
-                        "candidate from the proposal policy's actions to its cost (a trust region; 0 = none)")
-    p.add_argument("--late-blocks", type=int, default=ProposalQueryConfig().late_blocks,
-                   help="with a horizon-conditioned proposal policy: the blocks it is told it has once the "
-                        "goal's nominal time (25 steps) has passed")
-    p.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
-                   help="score a candidate at its last predicted step (the published protocol) or at its best "
-                        "one (min; success counts at any step); for the oracle too")
-    p.add_argument("--cost", choices=COST_SPACES, default=_DEFAULT_COST.space,
-                   help="latent: the protocol's MSE to the goal's latents; pose: the oracle's state distance "
-                        "between poses read from the predicted step and from the goal image by the readouts "
-                        "of CHECKPOINT/pose_readout.pt (`wag-plan fit-pose-readout`)")
-    p.add_argument("--within-budget", action="store_true",
-                   help="score only the predicted blocks inside the episode's remaining env steps (matters "
-                        "with --execute-blocks < 5, where late plans reach past the budget); for the oracle too")
-    p.add_argument("--ensemble", type=Path, nargs="+", default=(), metavar="PREDICTOR_PT",
-                   help="more predictors of --model's kind, trained on the checkpoint encoder's slots (e.g. another "
-                        "seed's `wag-plan train` best.pt): a plan's cost is the mean of every predictor's latent "
-                        "cost, the checkpoint's included, so plans the models disagree on cost more")
-    p.add_argument("--out", type=Path, default=None,
-                   help="results directory (default results/evaluate-MODEL-PLANNER); resumes finished seeds")
-    p.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
-    p.add_argument("--video", type=Path, default=None, help="write an mp4 and a PNG frame strip (observed over imagined, 8 steps) of each of "
-                        "the first episodes of the first seed here")
-    p.add_argument("--video-episodes", type=int, default=4)
-    p.add_argument("--record", type=Path, default=None,
-                   help="replay every executed episode into a dataset in this directory (one in ten to its val "
-                        "split), to train the world model on what the planner does: `wag-plan train --extra-data`")
-    p.add_argument("--record-past-success", action="store_true",
-                   help="with --record: plan and act on to the step budget after an episode's success, so that "
-                        "short successful episodes also yield training windows (success still counts at its first "
-                        "step; the final errors become the last step's)")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
-    p.add_argument("--precision", choices=ROLLOUT_PRECISIONS, default=ROLLOUT_PRECISIONS[0],
-                   help="the world model's rollouts in float32 (default) or bfloat16 (faster on CPUs with AMX and "
-                        "on GPUs, 7-9x SLOWER on CPUs without bf16 units, e.g. AVX2-only; predictions differ "
-                        "slightly, recorded in results.json)")
-    p.add_argument("--workers", type=int, default=RuntimeConfig.workers,
-                   help="processes for the oracle's simulator rollouts (default %(default)s)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own, one per core); give 1 when another "
-                        "job shares the cores: contended threads ran the small per-problem rollouts up to 10x slower")
-    p.add_argument("--no-progress", action="store_true")
+        usage="wag-plan evaluate [options]", allow_abbrev=False,  # no abbreviation may reach a removed flag
+        formatter_class=_NoHyphenBreaks,
+        description=f"Planning success on PushT with the published protocol: per seed, {d.episodes_per_seed} "
+                    f"start/goal pairs {d.goal_offset} steps apart, a {d.budget_steps}-step budget, success at any "
+                    "step (docs/PROTOCOL.md).")
+    g = p.add_argument_group("protocol")
+    g.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="S")
+    g.add_argument("--checkpoint", type=Path, default=Path("checkpoints/pusht"), metavar="DIR",
+                   help="encoder.pt, wag.pt / cjepa.pt, episodes.npz")
+    g.add_argument("--episodes-file", type=Path, default=None, metavar="NPZ",
+                   help="episode bundle (default CHECKPOINT/episodes.npz)")
+    g.add_argument("--episodes", type=int, default=d.episodes_per_seed, metavar="N",
+                   help="episodes per seed (default %(default)s)")
+
+    g = p.add_argument_group("planner", "budget defaults: " + _budget_defaults())
+    g.add_argument("--planner", type=planner_argument, choices=PLANNER_NAMES, default="cem", metavar="NAME",
+                   help=f"{' | '.join(PLANNER_NAMES)} (default %(default)s; docs/PROTOCOL.md)")
+    g.add_argument("--samples", type=int, default=None, metavar="N")
+    g.add_argument("--elites", type=int, default=None, metavar="N")
+    g.add_argument("--iterations", type=int, default=None, metavar="N")
+    g.add_argument("--init-std", type=float, default=None, metavar="X",
+                   help="initial std, z-scored actions (default 1; -policy 0.5)")
+    g.add_argument("--temperature", type=float, default=None, metavar="X",
+                   help=f"mppi's temperature in cost units (default {_DEFAULT_BUDGET.mppi_temperature})")
+    g.add_argument("--execute-blocks", type=int, default=None, metavar="K",
+                   help=f"blocks executed per plan (default all {d.horizon}; 1 = closed loop)")
+    g.add_argument("--cost-over", choices=COST_OVER, default=_DEFAULT_COST.cost_over,
+                   help="score a plan's last (default) or best step")
+    g.add_argument("--within-budget", action="store_true", help="score only the blocks inside the step budget")
+    g.add_argument("--proposal-weight", type=float, default=_DEFAULT_COST.proposal_weight, metavar="W",
+                   help="-policy planners: trust region around the policy")
+
+    g = p.add_argument_group("model and cost")
+    g.add_argument("--model", choices=MODEL_NAMES, default="wag",
+                   help="world model; oracle / oracle-latent: the simulator")
+    g.add_argument("--slot-weight", type=float, default=_DEFAULT_COST.slot_weight, metavar="W",
+                   help="weight of the slots' MSE in the latent cost")
+    g.add_argument("--proprio-weight", type=float, default=_DEFAULT_COST.proprio_weight, metavar="W",
+                   help="weight of the proprio's MSE in the latent cost")
+
+    g = p.add_argument_group("output")
+    g.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="results (default results/evaluate-MODEL-PLANNER)")
+    g.add_argument("--no-resume", action="store_true", help="recompute every seed, overwriting OUT")
+    g.add_argument("--video", type=Path, default=None, metavar="DIR",
+                   help="mp4 + PNG frame strip (observed over imagined) of the first seed's first episodes")
+    g.add_argument("--video-episodes", type=int, default=4, metavar="N", help="episodes filmed (default %(default)s)")
+    g.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="the executed episodes as a dataset, for train --extra-data")
+    g.add_argument("--record-past-success", action="store_true",
+                   help="with --record: act on to the budget after success")
+
+    g = p.add_argument_group("runtime", "never changes a result")
+    g.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
+    g.add_argument("--workers", type=int, default=RuntimeConfig.workers, metavar="N",
+                   help="oracle's simulator processes (default %(default)s)")
+    g.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch CPU threads (give 1 when the cores are shared)")
+    g.add_argument("--no-progress", action="store_true")
+
+    g = p.add_argument_group("to be measured again on the new encoder and predictor",
+                             "no gain on the shipped ones (docs/EXPERIMENTS.md)")
+    g.add_argument("--ensemble", type=Path, nargs="+", default=(), metavar="PT",
+                   help="more predictors; the cost is their mean")
+    g.add_argument("--slot-weights", type=float, nargs="+", default=None, metavar="W",
+                   help="one weight per slot: background, goal, block, agent")
+    g.add_argument("--cost", choices=COST_SPACES, default=_DEFAULT_COST.space,
+                   help="pose: CHECKPOINT/pose_readout.pt's pose cost")
+    add_removed_flags(p)
     p.set_defaults(func=_run_evaluate)
 
     e = subparsers.add_parser(
@@ -122,7 +114,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
     return budget_from_flags(args.model, args.planner, args.samples, args.elites, args.iterations, args.init_std,
-                             args.refine_steps, args.refine_lr, args.temperature)
+                             args.temperature)
+
+
+def _budget_defaults() -> str:
+    b, o = _DEFAULT_BUDGET, ORACLE_PLANNER
+    return (f"samples/elites/iterations {b.num_samples}/{b.num_elites}/{b.iterations}, "
+            f"oracle {o.num_samples}/{o.num_elites}/{o.iterations}")
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -138,10 +136,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                               cost_over=args.cost_over, proposal_weight=args.proposal_weight,
                               slot_weights=args.slot_weights, within_budget=args.within_budget,
                               space=args.cost),
-        proposal_query=ProposalQueryConfig(late_blocks=args.late_blocks),
         runtime=RuntimeConfig(device=args.device, workers=args.workers, threads=args.threads),
-        resume=not args.no_resume, progress=not args.no_progress, rollout_precision=args.precision,
-        ensemble=tuple(args.ensemble))
+        resume=not args.no_resume, progress=not args.no_progress, ensemble=tuple(args.ensemble))
     evaluate(opts)
     return 0
 

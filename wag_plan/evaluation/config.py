@@ -13,8 +13,8 @@ from typing import Any
 
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
-PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-grad", "cem-policy", "cem-policy-grad",
-                                  "icem-policy", "policy", "random", "noop")
+PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-policy", "icem-policy", "policy", "random",
+                                  "noop")
 MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle", "oracle-latent")
 # Models that plan with the true simulator (privileged baselines): the oracle scores the true
 # outcome's state, the latent oracle its rendered frame's latents (evaluation.true_dynamics).
@@ -23,10 +23,7 @@ SIMULATOR_MODELS: tuple[str, ...] = ("oracle", "oracle-latent")
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
 # Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):
 # "policy" executes its proposal as it is; "cem-policy" starts CEM from it, "icem-policy" iCEM.
-PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "cem-policy-grad", "icem-policy", "policy")
-# Planners that refine CEM's result by gradient descent through the world model (differentiable
-# models only: not the oracle).
-GRADIENT_PLANNERS: tuple[str, ...] = ("cem-grad", "cem-policy-grad")
+PROPOSAL_PLANNERS: tuple[str, ...] = ("cem-policy", "icem-policy", "policy")
 
 
 @dataclass(frozen=True)
@@ -86,8 +83,6 @@ class ProtocolConfig:
 class PlannerConfig:
     """Sampling budget of the optimiser (CEM's names; MPPI/iCEM/shooting reuse them).
 
-    refine_steps / refine_lr / refine_count: the gradient planners' Adam steps, learning rate
-    (z-scored action units) and how many sequences (CEM's result + its best elites) they refine.
     mppi_temperature: MPPI's temperature, in cost units (``planners.MPPI``'s default 1.0).
     """
 
@@ -95,33 +90,35 @@ class PlannerConfig:
     num_elites: int = 30
     iterations: int = 30
     init_std: float = 1.0
-    refine_steps: int = 20
-    refine_lr: float = 0.05
-    refine_count: int = 4
     mppi_temperature: float = 1.0
 
     def __post_init__(self) -> None:
-        if min(self.num_samples, self.num_elites, self.iterations, self.refine_steps, self.refine_count) < 1:
+        if min(self.num_samples, self.num_elites, self.iterations) < 1:
             raise ValueError(f"planner budget must be positive, got {self}")
         if self.num_elites > self.num_samples:
             raise ValueError(f"num_elites {self.num_elites} > num_samples {self.num_samples}")
         if not self.init_std > 0:
             raise ValueError(f"init_std must be > 0, got {self.init_std}")
-        if not self.refine_lr > 0:
-            raise ValueError(f"refine_lr must be > 0, got {self.refine_lr}")
         if not self.mppi_temperature > 0:
             raise ValueError(f"mppi_temperature must be > 0, got {self.mppi_temperature}")
 
     def settings_of(self, planner: str) -> dict[str, Any]:
         """The settings that ``planner`` reads, as results record them (and resume compares):
-        MPPI's temperature only for MPPI, so other planners' runs keep their fingerprint."""
+        MPPI's temperature only for MPPI, so other planners' runs keep their fingerprint; and the
+        removed gradient refinement's settings at the fixed values every result recorded, so that
+        results written before its removal still resume."""
         settings = dataclasses.asdict(self)
         if planner != "mppi":
             del settings["mppi_temperature"]
-        return settings
+        return {**settings, **REMOVED_REFINEMENT_SETTINGS}
 
     def label(self) -> str:
         return f"{self.num_samples}/{self.num_elites}/{self.iterations}"
+
+
+# What results.json's planner_config recorded for the gradient refinement (evaluation.removed)
+# while it existed; written unchanged so that fingerprints, and resuming, hold.
+REMOVED_REFINEMENT_SETTINGS: dict[str, Any] = {"refine_steps": 20, "refine_lr": 0.05, "refine_count": 4}
 
 
 # The true simulator is ~30 us per env step in Python: 300 x 30 x 25 steps x 100
@@ -144,14 +141,12 @@ def default_budget(model: str, planner: str) -> PlannerConfig:
 
 
 def budget_from_flags(model: str, planner: str, samples: int | None, elites: int | None,
-                      iterations: int | None, init_std: float | None, refine_steps: int | None = None,
-                      refine_lr: float | None = None, mppi_temperature: float | None = None
+                      iterations: int | None, init_std: float | None, mppi_temperature: float | None = None
                       ) -> PlannerConfig | None:
-    """``--samples/--elites/--iterations/--init-std/--refine-steps/--refine-lr/--temperature`` over
-    :func:`default_budget`; None when none is given (the run then uses the default). Elites
-    default to at most the samples."""
+    """``--samples/--elites/--iterations/--init-std/--temperature`` over :func:`default_budget`;
+    None when none is given (the run then uses the default). Elites default to at most the samples."""
     given = {"num_samples": samples, "iterations": iterations, "init_std": init_std,
-             "refine_steps": refine_steps, "refine_lr": refine_lr, "mppi_temperature": mppi_temperature}
+             "mppi_temperature": mppi_temperature}
     if elites is None and all(v is None for v in given.values()):
         return None
     base = default_budget(model, planner)
@@ -277,15 +272,12 @@ class RuntimeConfig:
             raise ValueError(f"encode_chunk and workers must be >= 1, got {self.encode_chunk} and {self.workers}")
 
 
-ROLLOUT_PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
-
-
 def config_dict(*configs: Any) -> dict[str, Any]:
     """Flat JSON-able view of several configs, keyed by class name."""
     return {type(c).__name__: dataclasses.asdict(c) for c in configs}
 
 
-__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS", "GRADIENT_PLANNERS",
+__all__ = ["ProtocolConfig", "PlannerConfig", "ORACLE_PLANNER", "PROPOSAL_CEM_PLANNER", "PROPOSAL_PLANNERS",
            "default_budget", "budget_from_flags", "COST_OVER", "LatentCostConfig", "ProposalQueryConfig", "OracleCostConfig",
-           "RuntimeConfig", "ROLLOUT_PRECISIONS", "PLANNER_NAMES", "MODEL_NAMES", "SIMULATOR_MODELS", "MODEL_FREE_PLANNERS",
+           "RuntimeConfig", "PLANNER_NAMES", "MODEL_NAMES", "SIMULATOR_MODELS", "MODEL_FREE_PLANNERS",
            "config_dict"]

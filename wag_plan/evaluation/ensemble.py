@@ -126,7 +126,7 @@ class EnsembleModel:
 
 
 def load_ensemble(first: EncoderPredictorModel, predictor_paths: Sequence[str | os.PathLike],
-                  model: str, device: torch.device, rollout_dtype: torch.dtype = torch.float32) -> EnsembleModel:
+                  model: str, device: torch.device) -> EnsembleModel:
     """``first`` (a checkpoint's encoder + predictor) and the predictors at ``predictor_paths``, each
     checked to be a ``model`` predictor trained on the slots of ``first``'s encoder."""
     members = [first]
@@ -136,5 +136,5 @@ def load_ensemble(first: EncoderPredictorModel, predictor_paths: Sequence[str | 
                                     "`wag-plan train` run's best.pt)")
         loaded = load_predictor_for(path, model, first.encoder, device)
         members.append(EncoderPredictorModel(first.encoder, loaded.predictor, loaded.stats, device,
-                                             first.encode_chunk, rollout_dtype))
+                                             first.encode_chunk))
     return EnsembleModel(members)

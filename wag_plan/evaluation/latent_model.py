@@ -16,7 +16,6 @@ The predictor must have been trained on the slots of exactly this encoder
 
 from __future__ import annotations
 
-import copy
 import os
 from pathlib import Path
 from typing import Any
@@ -46,16 +45,9 @@ class EncoderPredictorModel:
     """
 
     def __init__(self, encoder: Any, predictor: Any, stats: Any, device: torch.device,
-                 encode_chunk: int = 512, rollout_dtype: torch.dtype = torch.float32) -> None:
+                 encode_chunk: int = 512) -> None:
         cfg = predictor.config
         self.encoder, self.predictor, self.stats = encoder, predictor, stats
-        if rollout_dtype not in (torch.float32, torch.bfloat16):
-            raise ValueError(f"rollout_dtype must be float32 or bfloat16, got {rollout_dtype}")
-        # bfloat16 rollouts run on a bf16 copy of the predictor (AMX / tensor-core matmuls);
-        # predictions come back as float32, so costs are always computed in float32.
-        self.rollout_dtype = rollout_dtype
-        self._rollout_predictor = predictor if rollout_dtype == torch.float32 else \
-            copy.deepcopy(predictor).to(rollout_dtype)
         self.device = device
         self.history_len = int(cfg.history_len)
         self.frameskip = int(cfg.frameskip)
@@ -115,10 +107,9 @@ class EncoderPredictorModel:
     # --- dynamics ---------------------------------------------------------------------------
     def rollout(self, history: LatentState, history_actions: Tensor, candidates: Tensor,
                 final_only: bool = False) -> LatentState:
-        dt = self.rollout_dtype
-        out = self._rollout_predictor.rollout(history.slots.to(dt), history.proprio.to(dt), history_actions.to(dt),
-                                              candidates.to(dt), final_only=final_only)
-        return LatentState(out.slots.to(torch.float32), out.proprio.to(torch.float32))
+        out = self.predictor.rollout(history.slots, history.proprio, history_actions, candidates,
+                                     final_only=final_only)
+        return LatentState(out.slots, out.proprio)
 
     # --- for videos ---------------------------------------------------------------------------
     @property
@@ -149,7 +140,7 @@ def _require(path: Path, what: str) -> Path:
 
 
 def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: torch.device,
-                      encode_chunk: int = 512, rollout_dtype: torch.dtype = torch.float32) -> EncoderPredictorModel:
+                      encode_chunk: int = 512) -> EncoderPredictorModel:
     """Encoder + ``model`` predictor from ``checkpoint_dir``, checked to belong together."""
     from wag_plan.encoders import load_encoder
 
@@ -161,7 +152,7 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
     encoder = load_encoder(_require(root / ENCODER_FILE, "the object encoder"), device=device)
     loaded = load_predictor_for(_require(root / PREDICTOR_FILES[model], f"the {model} predictor"), model, encoder,
                                 device)
-    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk, rollout_dtype)
+    return EncoderPredictorModel(encoder, loaded.predictor, loaded.stats, device, encode_chunk)
 
 
 def load_predictor_for(path: Path, model: str, encoder: Any, device: torch.device) -> Any:

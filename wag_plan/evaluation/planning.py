@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from wag_plan.evaluation.config import GRADIENT_PLANNERS, PlannerConfig
+from wag_plan.evaluation.config import PlannerConfig
 
 # --planner name -> class name in the planners package.
 _PLANNER_CLASSES = {"cem": "CEM", "mppi": "MPPI", "icem": "ICEM", "shooting": "RandomShooting",
-                    "cem-policy": "CEM", "cem-grad": "CEM", "cem-policy-grad": "CEM", "icem-policy": "ICEM"}
+                    "cem-policy": "CEM", "icem-policy": "ICEM"}
 
 
 def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
@@ -18,7 +18,6 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     CEM and iCEM take the whole budget; MPPI has no elites (it weights every
     sample) and random shooting has neither elites nor iterations beyond one
     round of ``num_samples * iterations`` samples, so the same compute is spent.
-    The ``-grad`` planners are CEM followed by :class:`planners.GradientRefinement`.
     """
     if name not in _PLANNER_CLASSES:
         raise ValueError(f"unknown planner {name!r}; choose one of {sorted(_PLANNER_CLASSES)} "
@@ -31,10 +30,6 @@ def make_planner(name: str, config: PlannerConfig, seed: int = 0) -> Any:
     if cls is None:
         raise ValueError(f"planners has no {_PLANNER_CLASSES[name]} (yet)")
     c = config
-    if name in GRADIENT_PLANNERS:
-        base = make_planner("cem", config, seed)
-        return planners.GradientRefinement(base=base, steps=c.refine_steps, lr=c.refine_lr,
-                                           num_refined=min(c.refine_count, c.num_elites + 1))
     if name in ("cem", "icem", "cem-policy", "icem-policy"):
         return cls(num_samples=c.num_samples, num_elites=c.num_elites, iterations=c.iterations,
                    init_std=c.init_std, seed=seed)
@@ -49,15 +44,11 @@ def bounded(planner: Any, bounds: Any) -> Any:
 
     The agents bound every search to the env's action space (in their z-scored units), so that
     the candidates a model scores are the actions the env executes (it clips the rest). A planner
-    with bounds of its own keeps them; a gradient refinement is bounded through its base (it
-    clamps into its base's bounds); anything else (a test stub) is returned as it is. The planner
+    with bounds of its own keeps them; anything else (a test stub) is returned as it is. The planner
     is rebuilt from its settings, so it must not have planned yet (its seed starts it afresh).
     """
     if not dataclasses.is_dataclass(planner) or isinstance(planner, type):
         return planner
-    names = {f.name for f in dataclasses.fields(planner)}
-    if "bounds" in names:
-        return planner if planner.bounds is not None else dataclasses.replace(planner, bounds=bounds)
-    if "base" in names:
-        return dataclasses.replace(planner, base=bounded(planner.base, bounds))
-    return planner
+    if "bounds" not in {f.name for f in dataclasses.fields(planner)}:
+        return planner
+    return planner if planner.bounds is not None else dataclasses.replace(planner, bounds=bounds)

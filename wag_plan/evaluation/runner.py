@@ -13,11 +13,10 @@ import torch
 
 from wag_plan.device import apply_threads, resolve_device
 from wag_plan.evaluation.agents import LatentPlanningAgent, NoopAgent, RandomAgent
-from wag_plan.evaluation.config import (GRADIENT_PLANNERS, MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES,
-                                        PROPOSAL_PLANNERS, ROLLOUT_PRECISIONS, SIMULATOR_MODELS, LatentCostConfig,
-                                        OracleCostConfig,
-                                        PlannerConfig, ProposalQueryConfig, ProtocolConfig, RuntimeConfig,
-                                        default_budget)
+from wag_plan.evaluation.config import (MODEL_FREE_PLANNERS, MODEL_NAMES, PLANNER_NAMES, PROPOSAL_PLANNERS,
+                                        SIMULATOR_MODELS, LatentCostConfig, OracleCostConfig, PlannerConfig,
+                                        ProposalQueryConfig, ProtocolConfig, RuntimeConfig, default_budget)
+from wag_plan.evaluation.removed import check_planner_name
 from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.ensemble import load_ensemble
 from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, pose_cost_header
@@ -65,9 +64,6 @@ class EvaluateOptions:
     cost: LatentCostConfig = field(default_factory=LatentCostConfig)
     proposal_query: ProposalQueryConfig = field(default_factory=ProposalQueryConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-    # The world model's rollouts in float32 (default) or bfloat16 (~1.5x faster on CPUs with AMX;
-    # the predictions differ slightly, so it is part of what a result is, unlike RuntimeConfig).
-    rollout_precision: str = "float32"
     # More predictors (.pt files trained on the checkpoint's encoder's slots): the latent cost
     # becomes the mean over the checkpoint's predictor and these (evaluation.ensemble).
     ensemble: tuple[Path, ...] = ()
@@ -75,6 +71,7 @@ class EvaluateOptions:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        check_planner_name(self.planner)
         if self.planner not in PLANNER_NAMES:
             raise ValueError(f"unknown planner {self.planner!r}; choose one of {', '.join(PLANNER_NAMES)}")
         if self.model not in MODEL_NAMES:
@@ -91,9 +88,6 @@ class EvaluateOptions:
                              f"--planner {self.planner} scores no plan with a latent model; drop --ensemble")
         if self.cost.space == "pose":
             self._check_pose_cost_is_read()
-        if self.rollout_precision not in ROLLOUT_PRECISIONS:
-            raise ValueError(f"unknown rollout precision {self.rollout_precision!r}; choose one of "
-                             f"{', '.join(ROLLOUT_PRECISIONS)}")
 
     def _check_pose_cost_is_read(self) -> None:
         """Refuse ``--cost pose`` where no plan is scored with it, rather than demand its readout
@@ -142,9 +136,6 @@ def build_agent(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict
         header.update(model="none", planner_budget="none", observation="none",
                       random_actions={"mean": mean.tolist(), "std": std.tolist()})
         return RandomAgent(protocol, mean, std), header, digests
-    if opts.planner in GRADIENT_PLANNERS and opts.model in SIMULATOR_MODELS:
-        raise ValueError(f"--planner {opts.planner} differentiates through the world model; the {opts.model}'s "
-                         "simulator is not differentiable (use --planner cem or cem-policy)")
     if opts.planner == "policy" and opts.model in SIMULATOR_MODELS:
         raise ValueError(f"--planner policy executes the proposal policy without a model; run it with --model wag "
                          f"(--model {opts.model} takes --planner cem-policy: CEM in the simulator from the policy)")
@@ -221,8 +212,7 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     protocol = opts.protocol
     header: dict[str, Any] = {}
     device = resolve_device(opts.runtime.device)
-    rollout_dtype = getattr(torch, opts.rollout_precision)
-    model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk, rollout_dtype)
+    model = load_latent_model(opts.checkpoint, model_name, device, opts.runtime.encode_chunk)
     encoder_size = getattr(getattr(model.encoder, "config", None), "image_size", None)
     if encoder_size is not None and not model.observes_state and int(encoder_size) != bundle.render_size:
         raise ValueError(f"mismatched checkpoint: the encoder reads {encoder_size} px frames but the episode "
@@ -231,10 +221,12 @@ def _latent_agent(opts: EvaluateOptions, bundle: EpisodeBundle, model_name: str,
     digests = {ENCODER_FILE: file_digest(root / ENCODER_FILE),
                PREDICTOR_FILES[model_name]: file_digest(root / PREDICTOR_FILES[model_name])}
     header.update(model=model_name, observation="state (upper-bound ablation)" if model.observes_state else "pixels",
-                  cost=_cost_header(opts.cost), rollout_precision=opts.rollout_precision,
+                  # Rollouts are float32 since --precision went (evaluation.removed); still recorded, so
+                  # that results written before keep their fingerprint and resume.
+                  cost=_cost_header(opts.cost), rollout_precision="float32",
                   device=str(device), encoder_kind=getattr(model.encoder, "kind", None))
     if opts.ensemble:
-        model = load_ensemble(model, opts.ensemble, model_name, device, rollout_dtype)
+        model = load_ensemble(model, opts.ensemble, model_name, device)
         # Listed only when given, so the fingerprints of single-model results stay as they were.
         header.update(ensemble={"predictors": [PREDICTOR_FILES[model_name], *map(str, opts.ensemble)],
                                 "cost": "the mean of the members' latent costs"})
@@ -301,8 +293,6 @@ def evaluate(opts: EvaluateOptions, log: Any = print) -> dict[str, Any]:
     old_threads = torch.get_num_threads()
     apply_threads(opts.runtime.threads)  # None leaves torch's own (one per core); below 1 is refused
     try:
-        # Built outside inference mode: the gradient planners differentiate through the model's
-        # parameters, which autograd cannot do with tensors made in inference mode.
         agent, header, digests = build_agent(opts, bundle)
         with torch.inference_mode():
             return _evaluate(opts, bundle, bundle_path, agent, header, digests, t0, log)
