@@ -24,6 +24,27 @@ class _NoHyphenBreaks(argparse.HelpFormatter):
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """export-episodes, then evaluate (the order of ``wag-plan --help``: the pipeline's)."""
+    _register_export(subparsers)
+    _register_evaluate(subparsers)
+
+
+def _register_export(subparsers: argparse._SubParsersAction) -> None:
+    e = subparsers.add_parser(
+        "export-episodes", help="extract the evaluation episodes of a dataset into an episodes.npz",
+        description="Write the held-out trajectories (sim states + actions; only the needed 26-row windows of "
+                    "seeds 0..9 when the split is large) that `wag-plan evaluate` samples from.")
+    e.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
+    e.add_argument("--out", type=Path, required=True, help="e.g. checkpoints/pusht/episodes.npz")
+    e.add_argument("--split", default="val")
+    e.add_argument("--window-seeds", type=int, nargs="+", default=None,
+                   help="when the split is too large to ship whole: the evaluation seeds whose start/goal windows "
+                        "are kept (default 0..9; e.g. other seeds of the train split to record plans on)")
+    e.add_argument("--window-episodes", type=int, default=50, help="episodes per seed kept (default %(default)s)")
+    e.set_defaults(func=_run_export)
+
+
+def _register_evaluate(subparsers: argparse._SubParsersAction) -> None:
     d = _DEFAULT_PROTOCOL
     p = subparsers.add_parser(
         "evaluate", help="plan on held-out start/goal pairs and report the success rate",
@@ -98,18 +119,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_removed_flags(p)
     p.set_defaults(func=_run_evaluate)
 
-    e = subparsers.add_parser(
-        "export-episodes", help="extract the evaluation episodes of a dataset into an episodes.npz",
-        description="Write the held-out trajectories (sim states + actions; only the needed 26-row windows of "
-                    "seeds 0..9 when the split is large) that `wag-plan evaluate` samples from.")
-    e.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
-    e.add_argument("--out", type=Path, required=True, help="e.g. checkpoints/pusht/episodes.npz")
-    e.add_argument("--split", default="val")
-    e.add_argument("--window-seeds", type=int, nargs="+", default=None,
-                   help="when the split is too large to ship whole: the evaluation seeds whose start/goal windows "
-                        "are kept (default 0..9; e.g. other seeds of the train split to record plans on)")
-    e.add_argument("--window-episodes", type=int, default=50, help="episodes per seed kept (default %(default)s)")
-    e.set_defaults(func=_run_export)
 
 
 def _budget(args: argparse.Namespace) -> PlannerConfig | None:
