@@ -7,7 +7,7 @@ no dataset written) under the previous expert settings, single changes of
 them and the current ``COLLECT_EXPERT``, and prints per variant the fraction
 of steps with agent-block contact and of 25-step windows in which the block
 moves >= 20 px or turns >= pi/9 (what `wag-plan data-stats` measures on a
-dataset), plus the noise-free expert's success rate (`expert-eval`, 50
+dataset), plus the noise-free expert's success rate (`wag-plan lab expert-eval`, 50
 episodes) for the same structural settings.
 """
 

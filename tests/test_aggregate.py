@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from wag_plan.aggregate import AggregateConfig, aggregate_stages
+from wag_plan.lab.aggregate import AggregateConfig, aggregate_stages
 from wag_plan.cli import main
 from helpers_eval import encoded_scripted_checkpoint
 

@@ -15,7 +15,7 @@ from test_train_data import FAKE_HASH, make_fake_dataset
 from wag_plan.cli import main
 from wag_plan.model.normalization import NormStats
 from wag_plan.proposal import ProposalConfig, ProposalPolicy, load_proposal
-from wag_plan.proposal.dagger import LABELS_CONFIG, LABELS_KIND, TeacherLabels, labels_path, load_label_dirs
+from wag_plan.proposal.teacher_labels import LABELS_CONFIG, LABELS_KIND, TeacherLabels, labels_path, load_label_dirs
 from wag_plan.proposal.training import ProposalTrainConfig, train_proposal
 
 TINY = ProposalConfig(width=32, hidden_layers=1)
@@ -89,7 +89,7 @@ def test_labelling_resumes_refuses_other_settings_and_val_problems(checkpoint: P
 
 
 def test_the_policy_plans_from_observations_only(checkpoint: Path, tmp_path: Path, monkeypatch) -> None:
-    from wag_plan.evaluation.agents import LatentPlanningAgent
+    from wag_plan.evaluation.agents.latent import LatentPlanningAgent
     from wag_plan.evaluation.protocol import PrivilegedPlanRequest
 
     seen = []
@@ -188,7 +188,7 @@ def test_labels_of_another_encoder_or_dataset_are_refused(data_dir: Path, tmp_pa
 
 def test_label_fit_scores_policies_and_a_second_teacher_on_the_same_states(checkpoint: Path, tmp_path: Path,
                                                                            capsys: pytest.CaptureFixture) -> None:
-    from wag_plan.proposal.dagger import first_block_errors, policy_first_blocks
+    from wag_plan.lab.dagger import first_block_errors, policy_first_blocks
 
     assert _label(checkpoint, tmp_path / "a") == 0
     # Another teacher budget, the same executed policy: the same states, other labels.

@@ -66,7 +66,7 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
 
 
 def test_neighbour_shares_count_the_fixed_action_edge_and_split_history_from_future() -> None:
-    from wag_plan.model.probe import neighbour_shares
+    from wag_plan.lab.probe_predictor import neighbour_shares
 
     torch.manual_seed(0)
     model = build_predictor(WagConfig(slot_dim=16, mlp_width=8, proprio_head_width=8, pred_len=4,

@@ -21,18 +21,18 @@ PIPELINE_MODULES: tuple[str, ...] = (
     "wag_plan.training.command",  # train
     "wag_plan.proposal.training",  # train-proposal
     "wag_plan.evaluation.cli",  # export-episodes, evaluate
-    "wag_plan.evaluation.compare",  # compare
+    "wag_plan.evaluation.report.compare",  # compare
     "wag_plan.reproduce",  # reproduce
 )
 
 # Modules that define the `wag-plan lab` commands, in the order `wag-plan lab --help` lists them.
 LAB_MODULES: tuple[str, ...] = (
     "wag_plan.lab.exploitation",  # check-exploitation
-    "wag_plan.model.probe",  # probe-predictor
+    "wag_plan.lab.probe_predictor",  # probe-predictor
     "wag_plan.lab.cost_trace",  # plot-costs
     "wag_plan.lab.pose_fit",  # fit-pose-readout
-    "wag_plan.proposal.label_command",  # label-proposal, label-fit
-    "wag_plan.aggregate",  # aggregate
+    "wag_plan.lab.labels",  # label-proposal, label-fit
+    "wag_plan.lab.aggregate",  # aggregate
     "wag_plan.lab.expert_eval",  # expert-eval
 )
 

@@ -7,7 +7,7 @@ MSE. The best-validation checkpoint is kept (``OUT/best.pt``, what
 ``evaluate`` loads as ``CHECKPOINT/proposal.pt``); ``OUT/last.pt`` resumes.
 
 ``--labels DIR`` adds the teacher-labelled states of ``wag-plan lab label-proposal``
-(DAgger, ``proposal.dagger``) to every epoch, ``--labels-repeat`` times each, as
+(DAgger, ``lab.dagger``) to every epoch, ``--labels-repeat`` times each, as
 batches of their own; ``--init-from`` starts from a trained policy's weights.
 ``--extra-data DIR`` adds the windows of recorded episodes (``wag-plan evaluate
 --record``, encoded) with their own hindsight goals, ``--extra-repeat`` times each:
@@ -250,7 +250,7 @@ def _load_labels(dirs: tuple[Path, ...], encoder_hash: str, stats: NormStats, mo
     """The teacher labels of ``dirs`` as tensors on ``device``, checked against the policy's shapes."""
     if not dirs:
         return None
-    from wag_plan.proposal.dagger import load_label_dirs
+    from wag_plan.proposal.teacher_labels import load_label_dirs
 
     found = load_label_dirs(tuple(dirs), encoder_hash, stats)
     expected = (model_cfg.n_slots, model_cfg.slot_dim)

@@ -32,7 +32,7 @@ from typing import Any
 
 from wag_plan.atomic_io import copy_file_atomic, load_torch_checked, write_json_atomic
 from wag_plan.evaluation.config import COST_OVER, PLANNER_NAMES
-from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES
+from wag_plan.evaluation.world_model.latent_model import ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.model.checkpoint import PREDICTOR_KIND
 from wag_plan.reproduce import (PROVENANCE_FILE, STAGES_FILE, Stage, StageFailed, StageLog, StageSettingsChanged,
                                 check_finished_stages, read_json, require_counts, results_summary, run_stage, versions)

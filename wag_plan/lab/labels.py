@@ -1,4 +1,4 @@
-"""``wag-plan lab label-proposal``: DAgger labels for the proposal policy (see ``proposal.dagger``);
+"""``wag-plan lab label-proposal``: DAgger labels for the proposal policy (see ``lab.dagger``);
 ``wag-plan lab label-fit``: how far policies, or a second teacher, are from those labels."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from pathlib import Path
 
 from wag_plan.evaluation.config import (ORACLE_PLANNER, LatentCostConfig, ProposalQueryConfig, ProtocolConfig,
                                         RuntimeConfig, budget_from_flags)
-from wag_plan.proposal.dagger import DaggerConfig
+from wag_plan.lab.dagger import DaggerConfig
 
 _TEACHER_PLANNERS = ("cem-policy", "icem-policy")
 
@@ -68,7 +68,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
     from wag_plan.proposal import load_proposal
-    from wag_plan.proposal.dagger import first_block_errors, load_label_seeds, policy_first_blocks
+    from wag_plan.lab.dagger import first_block_errors, policy_first_blocks
+    from wag_plan.proposal.teacher_labels import load_label_seeds
 
     seeds = None if args.seeds is None else tuple(args.seeds)
     labels = load_label_seeds(args.labels, seeds)
@@ -93,7 +94,7 @@ def _run_fit(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from wag_plan.device import apply_threads
     from wag_plan.evaluation.runner import EvaluateOptions
-    from wag_plan.proposal.dagger import label_proposal
+    from wag_plan.lab.dagger import label_proposal
 
     apply_threads(args.threads)
     opts = EvaluateOptions(
