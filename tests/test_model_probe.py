@@ -90,7 +90,7 @@ def test_neighbour_shares_count_the_fixed_action_edge_and_split_history_from_fut
 
 
 def test_pose_readout_recovers_linearly_encoded_poses_and_its_errors_are_in_pixels():
-    from wag_plan.model.pose_readout import PoseReadout, pose_errors
+    from wag_plan.encoders.pose_readout import PoseReadout, pose_errors
 
     rng = np.random.default_rng(0)
     n = 2000

@@ -31,7 +31,7 @@ from wag_plan.encoders.pose_encoder import POSE_KIND, PoseEncoderConfig, PoseSlo
     block_keypoints
 from wag_plan.encoders.slot_attention import pixels_to_tensor
 from wag_plan.encoders.slot_cache import dataset_fingerprint
-from wag_plan.model.pose_readout import pose_errors
+from wag_plan.encoders.pose_readout import pose_errors
 
 STATE_SUFFIX = ".state.pt"
 TRAIN_STATE_KIND = "pose_encoder_train_state"

@@ -13,11 +13,11 @@ from wag_plan.atomic_io import write_png_atomic
 from wag_plan.encoders.frames import FrameSplit, evenly_spaced_rows, random_states
 from wag_plan.encoders.metrics import decomposition_metrics
 from wag_plan.encoders.pose_encoder import PoseSlotEncoder
+from wag_plan.encoders.pose_readout import PoseReadout, pose_errors
 from wag_plan.encoders.protocol import ObjectEncoder
 from wag_plan.encoders.slot_attention import SlotAutoencoder
+from wag_plan.encoders.slot_cache import slot_statistics
 from wag_plan.encoders.training import evaluate, predict_masks
-from wag_plan.model.normalization import slot_statistics
-from wag_plan.model.pose_readout import PoseReadout, pose_errors
 
 # Distinct colours for the per-slot argmax map (RGB).
 _SLOT_COLOURS = np.array([(230, 230, 230), (60, 180, 75), (245, 130, 48), (0, 90, 255),

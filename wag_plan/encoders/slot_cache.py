@@ -33,6 +33,9 @@ from wag_plan.atomic_io import write_json_atomic
 from wag_plan.encoders.frames import FrameSplit
 from wag_plan.encoders.protocol import ObjectEncoder
 
+# A dimension that never varies in the data (std 0) is left unscaled instead of divided by 0.
+MIN_STD = 1e-6
+
 SPLITS: tuple[str, ...] = ("train", "val")
 CACHE_FORMAT_VERSION = 1
 
@@ -183,3 +186,16 @@ def load_slot_cache_for(data_dir: str | Path, encoder: ObjectEncoder) -> dict[st
     return load_slot_cache(data_dir, encoder.encoder_hash())
 
 
+def slot_statistics(slots: np.ndarray, max_rows: int = 20_000) -> tuple[np.ndarray, float]:
+    """slots: (N, n_slots, dim), e.g. the memory-mapped train cache -> mean (n_slots, dim), global std.
+
+    Reads at most ``max_rows`` evenly spaced rows (deterministic), enough for 512
+    means and one std, without reading a 300k-row cache into memory.
+    """
+    if slots.ndim != 3 or slots.shape[0] == 0:
+        raise ValueError(f"slot statistics need slots of shape (rows > 0, n_slots, dim), got {slots.shape}")
+    step = max(1, -(-slots.shape[0] // max_rows))
+    sample = np.asarray(slots[::step], dtype=np.float64)
+    mean = sample.mean(axis=0)
+    std = float(np.sqrt(((sample - mean) ** 2).mean()))
+    return mean.astype(np.float32), std if std > MIN_STD else 1.0

@@ -59,7 +59,7 @@ def fit_pose_readouts(checkpoint_dir: Path, data_dir: Path, frames: int = 40_000
                       val_windows: int = 1_024, ridge: float = 1.0, seed: int = 0) -> PoseReadouts:
     """The two readouts of ``checkpoint_dir``'s encoder and WaG predictor, fitted on ``data_dir``."""
     from wag_plan.model import load_predictor
-    from wag_plan.model.pose_readout import PoseReadout, errors_by_step, fit_frame_readout, future_states
+    from wag_plan.encoders.pose_readout import PoseReadout, errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache, require_slot_cache
 
     if min(frames, windows, val_windows) < 1 or ridge <= 0:

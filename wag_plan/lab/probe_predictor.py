@@ -97,7 +97,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                     split: str = "val", readout_frames: int = 40_000, readout_ridge: float = 1.0) -> dict[str, Any]:
     """The table above as a dict: ``{token: {pred_mse, copy_mse, action_effect}}`` plus counts."""
     from wag_plan.model import load_predictor
-    from wag_plan.model.pose_readout import errors_by_step, fit_frame_readout, future_states
+    from wag_plan.encoders.pose_readout import errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache
 
     loaded = load_predictor(predictor_path)

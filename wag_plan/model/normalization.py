@@ -5,7 +5,7 @@ block is ``frameskip`` env actions laid out step-major, so its 10-d stats are
 the 2-d ones tiled ``frameskip`` times.
 
 Slots are centred per slot and dimension and divided by ONE global std
-(:func:`slot_statistics`, from the slot cache). Why: the encoder's slots are a
+(``encoders.slot_cache.slot_statistics``, from the slot cache). Why: the encoder's slots are a
 large constant per slot (norm ~3, its learned query) plus a small
 pose-dependent part (std ~0.08 per dimension), so raw, the pose is a faint
 ripple on the inputs and its MSE is ~100x smaller than the z-scored proprio's;
@@ -25,10 +25,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-ArrayLike = np.ndarray | Tensor
+from wag_plan.encoders.slot_cache import MIN_STD, slot_statistics
 
-# A dimension that never varies in the data (std 0) is left unscaled instead of divided by 0.
-_MIN_STD = 1e-6
+ArrayLike = np.ndarray | Tensor
 
 
 def _vector(name: str, values: Any, size: int) -> tuple[float, ...]:
@@ -39,7 +38,7 @@ def _vector(name: str, values: Any, size: int) -> tuple[float, ...]:
 
 
 def _safe_std(std: tuple[float, ...]) -> tuple[float, ...]:
-    return tuple(s if s > _MIN_STD else 1.0 for s in std)
+    return tuple(s if s > MIN_STD else 1.0 for s in std)
 
 
 def _apply(x: ArrayLike, shift: tuple[float, ...], scale: tuple[float, ...], inverse: bool) -> ArrayLike:
@@ -50,21 +49,6 @@ def _apply(x: ArrayLike, shift: tuple[float, ...], scale: tuple[float, ...], inv
     shift_a = np.asarray(shift, dtype=np.float32)
     scale_a = np.asarray(scale, dtype=np.float32)
     return (x * scale_a + shift_a if inverse else (x - shift_a) / scale_a).astype(np.float32)
-
-
-def slot_statistics(slots: np.ndarray, max_rows: int = 20_000) -> tuple[np.ndarray, float]:
-    """slots: (N, n_slots, dim), e.g. the memory-mapped train cache -> mean (n_slots, dim), global std.
-
-    Reads at most ``max_rows`` evenly spaced rows (deterministic), enough for 512
-    means and one std, without reading a 300k-row cache into memory.
-    """
-    if slots.ndim != 3 or slots.shape[0] == 0:
-        raise ValueError(f"slot statistics need slots of shape (rows > 0, n_slots, dim), got {slots.shape}")
-    step = max(1, -(-slots.shape[0] // max_rows))
-    sample = np.asarray(slots[::step], dtype=np.float64)
-    mean = sample.mean(axis=0)
-    std = float(np.sqrt(((sample - mean) ** 2).mean()))
-    return mean.astype(np.float32), std if std > _MIN_STD else 1.0
 
 
 @dataclass(frozen=True)
@@ -99,7 +83,7 @@ class NormStats:
         return cls(action_mean * frameskip, _safe_std(action_std * frameskip), proprio_mean, _safe_std(proprio_std))
 
     def with_slot_statistics(self, slots: np.ndarray) -> NormStats:
-        """These stats plus the slot mean and scale of ``slots`` (N, n_slots, dim), see :func:`slot_statistics`."""
+        """These stats plus the slot mean and scale of ``slots`` (N, n_slots, dim), see ``encoders.slot_cache.slot_statistics``."""
         mean, std = slot_statistics(slots)
         return replace(self, slot_mean=tuple(float(v) for v in mean.reshape(-1)), slot_std=std)
 

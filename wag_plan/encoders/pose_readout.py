@@ -5,8 +5,10 @@ say how precisely a latent state *locates* the objects, a ridge regression maps
 one frame's normalised slots and z-scored proprio to the agent's x, y and the
 block's x, y, cos(angle), sin(angle); its errors on held-out frames are the
 encoder's precision (true slots) or the predictor's (predicted slots).
-`wag-plan lab probe-predictor` reports them; the pose cost (``evaluation.pose_cost``) plans on
-two such readouts fitted by `wag-plan lab fit-pose-readout`.
+`encoder-report` reports them for the encoder's slots, `wag-plan lab probe-predictor` for the
+predictor's; the pose cost (``evaluation.world_model.pose_cost``) plans on two such readouts
+fitted by `wag-plan lab fit-pose-readout`. It lives with the encoders, the lowest layer that
+uses it (model, evaluation and lab import it from here).
 """
 
 from __future__ import annotations
