@@ -23,11 +23,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from wag_plan.encoders import StateEncoder  # noqa: E402
-from wag_plan.evaluation.agents import LatentPlanningAgent  # noqa: E402
+from wag_plan.evaluation.agents.latent import LatentPlanningAgent  # noqa: E402
 from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig  # noqa: E402
-from wag_plan.evaluation.costs import LatentCost  # noqa: E402
-from wag_plan.evaluation.latent_model import EncoderPredictorModel  # noqa: E402
-from wag_plan.evaluation.planning import make_planner  # noqa: E402
+from wag_plan.evaluation.world_model.costs import LatentCost  # noqa: E402
+from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel  # noqa: E402
+from wag_plan.evaluation.agents.planning import make_planner  # noqa: E402
 from wag_plan.evaluation.protocol import PlanRequest  # noqa: E402
 from wag_plan.model import CJepaConfig, NormStats, WagConfig, build_predictor  # noqa: E402
 

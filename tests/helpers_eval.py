@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wag_plan.evaluation.costs import as_tensor
+from wag_plan.evaluation.world_model.costs import as_tensor
 from wag_plan.evaluation.episodes import export_bundle
-from wag_plan.evaluation.latent_model import BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES
+from wag_plan.evaluation.world_model.latent_model import BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES
 from wag_plan.evaluation.protocol import LatentState
 
 _SCALE = 100.0  # px per latent unit

@@ -201,8 +201,8 @@ def test_the_latent_cost_reads_pose_slots_as_the_squared_pose_error():
     from types import SimpleNamespace
 
     from wag_plan.evaluation.config import LatentCostConfig
-    from wag_plan.evaluation.costs import LatentCost
-    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.evaluation.world_model.costs import LatentCost
+    from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
     from wag_plan.evaluation.protocol import LatentState
     from wag_plan.model.normalization import NormStats
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from wag_plan.cli import main
-from wag_plan.evaluation.video import PANEL, strip_steps
+from wag_plan.evaluation.report.video import PANEL, strip_steps
 from helpers_eval import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",
@@ -233,7 +233,8 @@ def test_exploitation_probe_scores_the_chosen_plan_and_executes_it_in_the_rankin
     from wag_plan.evaluation.episodes import build_episodes, load_bundle
     from wag_plan.lab.exploitation import CandidateRanking, ExploitationProbe, recorded_relative_actions
     from wag_plan.evaluation.loop import run_seed
-    from wag_plan.evaluation.runner import EvaluateOptions, build_agent
+    from wag_plan.evaluation.agents.build import build_agent
+    from wag_plan.evaluation.options import EvaluateOptions
 
     protocol = ProtocolConfig(episodes_per_seed=3)
     bundle = load_bundle(checkpoint / "episodes.npz")

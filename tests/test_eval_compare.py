@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from wag_plan.cli import main
-from wag_plan.evaluation.compare import compare, sign_test_p_value
+from wag_plan.evaluation.report.compare import compare, sign_test_p_value
 
 
 def _results(path: Path, successes: list[bool], start_x: float = 100.0) -> Path:

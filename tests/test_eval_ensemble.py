@@ -12,13 +12,13 @@ import torch
 
 from wag_plan.atomic_io import save_torch_atomic
 from wag_plan.cli import main
-from wag_plan.evaluation.agents import LatentPlanningAgent
+from wag_plan.evaluation.agents.latent import LatentPlanningAgent
 from wag_plan.evaluation.config import ProtocolConfig
-from wag_plan.evaluation.costs import LatentCost
-from wag_plan.evaluation.ensemble import EnsembleModel, load_ensemble
-from wag_plan.evaluation.latent_model import EncoderPredictorModel, load_latent_model
+from wag_plan.evaluation.world_model.costs import LatentCost
+from wag_plan.evaluation.world_model.ensemble import EnsembleModel, load_ensemble
+from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel, load_latent_model
 from wag_plan.evaluation.protocol import LatentState
-from wag_plan.evaluation.runner import EvaluateOptions
+from wag_plan.evaluation.options import EvaluateOptions
 from helpers_eval import write_tiny_checkpoint
 
 FAST = ["--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--device", "cpu",

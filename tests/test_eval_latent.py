@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from wag_plan.evaluation.agents import LatentPlanningAgent
+from wag_plan.evaluation.agents.latent import LatentPlanningAgent
 from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig
-from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.world_model.costs import LatentCost
 from wag_plan.evaluation.episodes import build_episodes, export_bundle, load_bundle
 from wag_plan.evaluation.loop import run_seed
-from wag_plan.evaluation.planning import make_planner
+from wag_plan.evaluation.agents.planning import make_planner
 from wag_plan.evaluation.protocol import LatentState
 from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 from helpers_eval import KinematicStubModel
@@ -106,7 +106,7 @@ def test_per_slot_weights_weigh_each_slots_mse_and_uniform_ones_give_the_plain_m
 
 def test_the_adapter_hands_the_predictor_normalised_slots_and_decodes_raw_ones():
     from wag_plan.encoders import StateEncoder
-    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
     from wag_plan.model import NormStats, WagConfig, build_predictor
 
     encoder = StateEncoder()
@@ -139,7 +139,7 @@ def test_latent_cost_of_a_rollout_reads_the_last_or_the_best_step():
 
 
 def test_the_proposal_trust_region_adds_the_weighted_distance_from_the_proposal():
-    from wag_plan.evaluation.agents import _near_proposal
+    from wag_plan.evaluation.agents.latent import _near_proposal
     from wag_plan.evaluation.config import LatentCostConfig
 
     proposal = torch.randn(2, 5, 10, generator=torch.Generator().manual_seed(0))
@@ -179,7 +179,7 @@ def test_the_agent_asks_only_for_the_steps_its_cost_reads(request_with_state):
 
 def test_the_adapter_returns_the_final_frame_of_the_full_rollout():
     from wag_plan.encoders import StateEncoder
-    from wag_plan.evaluation.latent_model import EncoderPredictorModel
+    from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
     from wag_plan.model import NormStats, WagConfig, build_predictor
 
     torch.manual_seed(0)
@@ -211,7 +211,7 @@ def test_the_mppi_temperature_reaches_mppi_and_only_mppi_records_it():
 
 def test_a_cost_within_budget_reads_only_the_leading_steps():
     from wag_plan.evaluation.config import LatentCostConfig
-    from wag_plan.evaluation.costs import blocks_in_budget
+    from wag_plan.evaluation.world_model.costs import blocks_in_budget
 
     slots = torch.stack([torch.full((2, 4, 8), v) for v in (2.0, 0.0, 1.0)], dim=1)  # step costs 4, 0, 1
     pred = LatentState(slots, torch.zeros(2, 3, 4))
@@ -277,7 +277,7 @@ def test_bounded_planners_search_as_before_inside_the_box():
     """bounded() gives each planner the box, keeps a planner's own bounds, and changes nothing for
     a search that never reaches the box."""
     from planners import ActionBounds
-    from wag_plan.evaluation.planning import bounded
+    from wag_plan.evaluation.agents.planning import bounded
 
     box = ActionBounds(-50.0, 50.0)
     budget = PlannerConfig(num_samples=30, num_elites=5, iterations=3, init_std=0.1)

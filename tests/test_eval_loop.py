@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from envs import PushTEnv
-from wag_plan.evaluation.agents import NoopAgent
+from wag_plan.evaluation.agents.baselines import NoopAgent
 from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig
 from wag_plan.evaluation.episodes import build_episodes, export_bundle, load_bundle, observation_state
 from wag_plan.evaluation.loop import run_seed
-from wag_plan.evaluation.oracle import OracleAgent, SimulatorPool
+from wag_plan.evaluation.agents.oracle import OracleAgent, SimulatorPool
 from wag_plan.evaluation.config import OracleCostConfig
-from wag_plan.evaluation.planning import make_planner
+from wag_plan.evaluation.agents.planning import make_planner
 from wag_plan.evaluation.protocol import PlanningLeakError, PlanRequest, PrivilegedPlanRequest
 from helpers_scripted_push import ScriptedPushConfig, write_scripted_dataset
 
@@ -150,7 +150,7 @@ def test_requests_refuse_anything_but_arrays(bundle):
 
 
 def test_failure_classes_from_observed_states():
-    from wag_plan.evaluation.report import failure_class
+    from wag_plan.evaluation.report.summary import failure_class
 
     goal = np.array([100.0, 100.0, 300.0, 300.0, 1.0, 0.0, 0.0])
     start = np.array([50.0, 50.0, 250.0, 250.0, 0.5, 0.0, 0.0])
@@ -188,7 +188,7 @@ def test_closed_loop_replans_every_block(bundle):
 
 
 def test_the_best_step_cost_is_the_minimum_over_the_simulated_steps(bundle, easy_episodes):
-    from wag_plan.evaluation.simulate import rollout_costs, rollout_states
+    from wag_plan.evaluation.agents.simulate import rollout_costs, rollout_states
 
     rng = np.random.default_rng(1)
     snaps = np.stack([e.start_sim for e in easy_episodes])
@@ -197,7 +197,7 @@ def test_the_best_step_cost_is_the_minimum_over_the_simulated_steps(bundle, easy
     last = rollout_costs(snaps, goals, actions, 20.0, 0.35)
     best = rollout_costs(snaps, goals, actions, 20.0, 0.35, over="min")
     states = rollout_states(snaps, actions)  # (3, 4, 6, 5)
-    from wag_plan.evaluation.costs import state_cost
+    from wag_plan.evaluation.world_model.costs import state_cost
 
     per_step = state_cost(states, goals[:, None, None], OracleCostConfig(20.0, 0.35))
     np.testing.assert_allclose(last, per_step[..., -1])
@@ -260,8 +260,8 @@ class OutOfSpaceAgent(SpyAgent):
 
 
 def test_executed_actions_are_clipped_counted_and_given_to_the_next_plan(bundle, tmp_path):
-    from wag_plan.evaluation.report import format_table, overall_summary, seed_summary
-    from wag_plan.evaluation.store import ResultStore
+    from wag_plan.evaluation.report.summary import format_table, overall_summary, seed_summary
+    from wag_plan.evaluation.report.store import ResultStore
 
     eps = build_episodes(bundle, 2, 4, PROTOCOL.goal_offset)
     agent = OutOfSpaceAgent()
@@ -297,7 +297,7 @@ def test_executed_actions_are_clipped_counted_and_given_to_the_next_plan(bundle,
 
 
 def test_simulated_rollouts_clip_as_the_env_does(easy_episodes):
-    from wag_plan.evaluation.simulate import rollout_states
+    from wag_plan.evaluation.agents.simulate import rollout_states
 
     snaps = np.stack([e.start_sim for e in easy_episodes[:1]])
     sent = np.tile(np.array([4.0, -0.3]), (1, 1, 6, 1))  # (P, N, T, 2), outside Box(-1, 1)

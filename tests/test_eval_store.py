@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from wag_plan.evaluation.store import ResultStore
+from wag_plan.evaluation.report.store import ResultStore
 
 CONFIG = {"model": "wag", "planner": "cem"}
 
@@ -41,7 +41,7 @@ def _seed_result(seed: int, device: str | None) -> dict:
 
 
 def test_pooled_timings_say_when_resumed_seeds_ran_on_another_device() -> None:
-    from wag_plan.evaluation.report import format_table, overall_summary
+    from wag_plan.evaluation.report.summary import format_table, overall_summary
 
     header = {"model": "wag", "planner": "cem", "planner_budget": "300/30/30"}
     same = overall_summary([_seed_result(0, "cpu"), _seed_result(1, "cpu")], header, 6.0)
@@ -55,7 +55,7 @@ def test_pooled_timings_say_when_resumed_seeds_ran_on_another_device() -> None:
 
 
 def test_actions_outside_the_space_are_totalled_and_older_seeds_still_resume(tmp_path: Path) -> None:
-    from wag_plan.evaluation.report import format_table, overall_summary
+    from wag_plan.evaluation.report.summary import format_table, overall_summary
 
     header = {"model": "wag", "planner": "cem", "planner_budget": "300/30/30"}
     counted = [{**_seed_result(0, "cpu"), "actions_outside_space": 3}, {**_seed_result(1, "cpu"),

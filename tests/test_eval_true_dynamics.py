@@ -13,10 +13,10 @@ from envs import PushTEnv
 from wag_plan.cli import main
 from wag_plan.evaluation.config import (ORACLE_PLANNER, LatentCostConfig, PlannerConfig, ProtocolConfig,
                                         RuntimeConfig, default_budget)
-from wag_plan.evaluation.costs import LatentCost
+from wag_plan.evaluation.world_model.costs import LatentCost
 from wag_plan.evaluation.episodes import PROPRIO_FROM_STATE, build_episodes, load_bundle
-from wag_plan.evaluation.latent_model import load_latent_model
-from wag_plan.evaluation.true_dynamics import TrueDynamicsLatentAgent
+from wag_plan.evaluation.world_model.latent_model import load_latent_model
+from wag_plan.evaluation.agents.true_dynamics import TrueDynamicsLatentAgent
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

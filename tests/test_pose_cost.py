@@ -16,7 +16,7 @@ from test_train_data import FAKE_HASH, make_fake_dataset
 from wag_plan.atomic_io import save_torch_atomic
 from wag_plan.cli import main
 from wag_plan.evaluation.config import LatentCostConfig
-from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, read_pose
+from wag_plan.evaluation.world_model.pose_cost import POSE_READOUT_FILE, PoseCost, PoseReadouts, read_pose
 from wag_plan.evaluation.protocol import LatentState
 from helpers_eval import encoded_scripted_checkpoint, write_tiny_checkpoint
 from wag_plan.model import NormStats, WagConfig, build_predictor, checkpoint_dict

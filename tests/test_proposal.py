@@ -87,7 +87,7 @@ def test_the_conditioned_loss_reads_goal_frame_k_and_only_the_first_k_blocks() -
 
 def test_the_planner_tells_the_policy_the_blocks_left_until_the_goal_is_due() -> None:
     from wag_plan.evaluation.config import ProposalQueryConfig, ProtocolConfig
-    from wag_plan.evaluation.latent_model import PolicyProposal
+    from wag_plan.evaluation.world_model.latent_model import PolicyProposal
 
     policy = ProposalPolicy(dataclasses.replace(TINY, horizon_conditioned=True))
     query = PolicyProposal(policy, ProtocolConfig(), ProposalQueryConfig(late_blocks=2))
@@ -270,9 +270,9 @@ def test_the_oracle_can_start_from_the_proposal_policy(checkpoint: Path, tmp_pat
 
 
 def test_the_proposal_sees_only_the_last_observation_and_the_goal() -> None:
-    from wag_plan.evaluation.agents import LatentPlanningAgent
+    from wag_plan.evaluation.agents.latent import LatentPlanningAgent
     from wag_plan.evaluation.config import ProtocolConfig
-    from wag_plan.evaluation.costs import LatentCost
+    from wag_plan.evaluation.world_model.costs import LatentCost
     from wag_plan.evaluation.protocol import PlanRequest
     from helpers_eval import KinematicStubModel
 

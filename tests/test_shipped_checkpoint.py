@@ -28,7 +28,7 @@ def test_checkpoint_is_complete_and_under_30_mb() -> None:
 def test_weights_load_safely_and_belong_together() -> None:
     import torch
 
-    from wag_plan.evaluation.latent_model import load_latent_model
+    from wag_plan.evaluation.world_model.latent_model import load_latent_model
 
     model = load_latent_model(CHECKPOINT, "wag", torch.device("cpu"))  # weights_only=True inside
     assert model.history_len == 3 and model.frameskip == 5 and model.action_dim == 10

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.atomic_io import copy_file_atomic, write_json_atomic
-from wag_plan.evaluation.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
+from wag_plan.evaluation.world_model.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
 from wag_plan.model.config import MASKING_KINDS, MESSAGE_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 

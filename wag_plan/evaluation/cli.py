@@ -133,7 +133,8 @@ def _budget_defaults() -> str:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from wag_plan.evaluation.runner import EvaluateOptions, evaluate
+    from wag_plan.evaluation.options import EvaluateOptions
+    from wag_plan.evaluation.runner import evaluate
 
     opts = EvaluateOptions(
         seeds=tuple(args.seeds), checkpoint=args.checkpoint, episodes_file=args.episodes_file,

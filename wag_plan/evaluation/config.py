@@ -17,7 +17,7 @@ PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-policy
                                   "noop")
 MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle", "oracle-latent")
 # Models that plan with the true simulator (privileged baselines): the oracle scores the true
-# outcome's state, the latent oracle its rendered frame's latents (evaluation.true_dynamics).
+# outcome's state, the latent oracle its rendered frame's latents (evaluation.agents.true_dynamics).
 SIMULATOR_MODELS: tuple[str, ...] = ("oracle", "oracle-latent")
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
@@ -201,7 +201,7 @@ class LatentCostConfig:
     replanning agent late in its episode is then not scored on what would happen after the
     budget has run out. Whole plans of the protocol (50 steps, 2 plans of 25) always fit, so
     it changes nothing there. ``space="pose"`` replaces the latent MSE by the learned pose cost
-    (``evaluation.pose_cost``: the oracle's state distance between poses read from the predicted
+    (``evaluation.world_model.pose_cost``: the oracle's state distance between poses read from the predicted
     step and from the goal image's latents); the weights above are then unused.
     """
 

@@ -149,7 +149,7 @@ class LatentWorldModel(Protocol):
     observes_state: the encoder reads states rather than pixels (the upper-bound ablation).
     device: where tensors live.
     A model may also offer ``member_rollouts`` (same arguments, a list of predictions): the latent
-    agent then scores each and averages the costs (``evaluation.ensemble.EnsembleModel``).
+    agent then scores each and averages the costs (``evaluation.world_model.ensemble.EnsembleModel``).
     """
 
     history_len: int

@@ -147,7 +147,8 @@ def label_proposal(opts: Any, config: DaggerConfig, out: Path, log: Any = print)
 
     from wag_plan.evaluation.episodes import build_episodes, load_bundle
     from wag_plan.evaluation.loop import run_seed
-    from wag_plan.evaluation.runner import build_agent, episodes_path
+    from wag_plan.evaluation.agents.build import build_agent
+    from wag_plan.evaluation.options import episodes_path
 
     if opts.model != "oracle":
         raise ValueError(f"the teacher is the oracle (--model oracle), got --model {opts.model}")

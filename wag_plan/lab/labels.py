@@ -93,7 +93,7 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from wag_plan.device import apply_threads
-    from wag_plan.evaluation.runner import EvaluateOptions
+    from wag_plan.evaluation.options import EvaluateOptions
     from wag_plan.lab.dagger import label_proposal
 
     apply_threads(args.threads)

@@ -28,9 +28,9 @@ import torch
 
 from wag_plan.data.windows import window_span
 from wag_plan.device import apply_threads
-from wag_plan.evaluation.latent_model import PREDICTOR_FILES
-from wag_plan.evaluation.pose_cost import POSE_READOUT_FILE, PoseReadouts
-from wag_plan.evaluation.store import file_digest
+from wag_plan.evaluation.world_model.latent_model import PREDICTOR_FILES
+from wag_plan.evaluation.world_model.pose_cost import POSE_READOUT_FILE, PoseReadouts
+from wag_plan.evaluation.report.store import file_digest
 
 ROLLOUT_BATCH = 512
 

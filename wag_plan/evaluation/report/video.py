@@ -24,7 +24,7 @@ import torch
 from envs import PushTRenderer
 from envs.geometry import AGENT_RADIUS, WORLD_SIZE, t_polygons
 from wag_plan.atomic_io import write_png_atomic
-from wag_plan.evaluation.agents import clip_to_action_space
+from wag_plan.evaluation.agents.latent import clip_to_action_space
 from wag_plan.evaluation.config import ProtocolConfig
 from wag_plan.evaluation.loop import SeedOutcome, build_request
 

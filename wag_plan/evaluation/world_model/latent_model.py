@@ -25,8 +25,8 @@ import torch
 from torch import Tensor
 
 from wag_plan.evaluation.config import ProposalQueryConfig, ProtocolConfig
-from wag_plan.evaluation.costs import as_tensor
 from wag_plan.evaluation.protocol import LatentState
+from wag_plan.evaluation.world_model.costs import as_tensor
 
 ENCODER_FILE = "encoder.pt"
 BUNDLE_FILE = "episodes.npz"

@@ -21,12 +21,12 @@ import torch
 from torch import Tensor
 
 from envs.render import PushTRenderer
-from wag_plan.evaluation.agents import LatentPlanningAgent, PlannerFactory, Proposal
+from wag_plan.evaluation.agents.latent import LatentPlanningAgent, PlannerFactory, Proposal
+from wag_plan.evaluation.agents.oracle import SimulatorPool
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
-from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.episodes import PROPRIO_FROM_STATE
-from wag_plan.evaluation.oracle import SimulatorPool
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest, PrivilegedPlanRequest
+from wag_plan.evaluation.world_model.costs import LatentCost
 
 
 class TrueDynamicsLatentAgent(LatentPlanningAgent):

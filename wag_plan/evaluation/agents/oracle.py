@@ -20,12 +20,12 @@ from torch import Tensor
 
 from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW
 from planners import ActionBounds
-from wag_plan.evaluation.agents import PlannerFactory, clip_to_action_space, plan_seed
+from wag_plan.evaluation.agents.latent import PlannerFactory, clip_to_action_space, plan_seed
+from wag_plan.evaluation.agents.planning import bounded
+from wag_plan.evaluation.agents.simulate import rollout_costs, rollout_states
 from wag_plan.evaluation.config import OracleCostConfig, ProtocolConfig
-from wag_plan.evaluation.cost_history import CostTrace
-from wag_plan.evaluation.planning import bounded
 from wag_plan.evaluation.protocol import PlanRequest, PrivilegedPlanRequest
-from wag_plan.evaluation.simulate import rollout_costs, rollout_states
+from wag_plan.evaluation.report.cost_history import CostTrace
 
 
 class SimulatorPool:

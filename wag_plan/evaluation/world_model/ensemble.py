@@ -1,6 +1,6 @@
 """An ensemble of latent predictors over one encoder: plans are scored by the members' mean cost.
 
-Why: a single predictor's errors are what the planner exploits (``wag-plan
+Why: a single predictor's errors are what the planner exploits (``wag-plan lab
 check-exploitation``: CEM's plan costs less in the model than the recorded,
 goal-reaching actions in nearly every episode). Averaging the cost over
 predictors trained apart (another seed, another message function) penalises a
@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wag_plan.evaluation.latent_model import EncoderPredictorModel, load_predictor_for
 from wag_plan.evaluation.protocol import LatentState
+from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel, load_predictor_for
 from wag_plan.model.normalization import NormStats
 
 

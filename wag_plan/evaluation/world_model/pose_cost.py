@@ -3,7 +3,7 @@
 The protocol's latent cost (MSE to the goal's slots) cannot tell a placed block from one 20 px
 off, and the predictor's slots are not the encoder's: a ridge readout fitted on encoded frames
 reads the block 25 steps ahead at 49 px from the predicted slots, while one fitted on the
-predicted slots themselves reads it at 26 px (`wag-plan fit-pose-readout`). So two linear
+predicted slots themselves reads it at 26 px (`wag-plan lab fit-pose-readout`). So two linear
 readouts are fitted on the dataset's train split, with its recorded states as targets:
 
 * ``encoder``:   one encoded frame's normalised slots + z-scored proprio -> pose; read on the goal
@@ -34,8 +34,8 @@ from torch import Tensor
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 from wag_plan.atomic_io import load_torch_checked, save_torch_atomic
 from wag_plan.evaluation.config import LatentCostConfig
-from wag_plan.evaluation.costs import LatentCost
 from wag_plan.evaluation.protocol import LatentState
+from wag_plan.evaluation.world_model.costs import LatentCost
 
 POSE_READOUT_FILE = "pose_readout.pt"
 POSE_READOUT_KIND = "pose_readout"
@@ -43,7 +43,7 @@ POSE_READOUT_KIND = "pose_readout"
 
 @dataclass(frozen=True)
 class PoseReadouts:
-    """encoder, predicted: (S * D + 4 + 1, 6) ridge weights (``model.pose_readout.PoseReadout``) from
+    """encoder, predicted: (S * D + 4 + 1, 6) ridge weights (``encoders.pose_readout.PoseReadout``) from
     [flattened slots, proprio, 1] to agent x, y, block x, y, cos, sin of the block angle.
     encoder_hash: the slot encoder both were fitted through; predictor_digest: ``file_digest`` of
     the predictor file whose rollouts the ``predicted`` one was fitted on; fit: how (counts, ridge,
@@ -69,7 +69,7 @@ class PoseReadouts:
                       dict(checkpoint["fit"]))
         except (KeyError, AttributeError, TypeError) as err:
             raise ValueError(f"{path}: not a complete pose readout file ({err}); refit it with "
-                             "`wag-plan fit-pose-readout`") from err
+                             "`wag-plan lab fit-pose-readout`") from err
         if encoder.shape != predicted.shape or encoder.ndim != 2 or encoder.shape[1] != 6:
             raise ValueError(f"{path}: readout weights of shapes {encoder.shape} and {predicted.shape}; "
                              "expected two (features, 6) arrays")
@@ -79,11 +79,11 @@ class PoseReadouts:
         """Refuse readouts fitted through another encoder, on another predictor, or of another size."""
         if self.encoder_hash != encoder_hash:
             raise ValueError(f"{path} was fitted on the slots of encoder {self.encoder_hash}, but the checkpoint's "
-                             f"encoder is {encoder_hash}; refit it: `wag-plan fit-pose-readout`")
+                             f"encoder is {encoder_hash}; refit it: `wag-plan lab fit-pose-readout`")
         if self.predictor_digest != predictor_digest:
             raise ValueError(f"{path} was fitted on the rollouts of a predictor file with digest "
                              f"{self.predictor_digest}, but the checkpoint's is {predictor_digest}; refit it: "
-                             "`wag-plan fit-pose-readout`")
+                             "`wag-plan lab fit-pose-readout`")
         if self.encoder.shape[0] != n_slots * slot_dim + 4 + 1:
             raise ValueError(f"{path} reads {self.encoder.shape[0]} features, the model gives "
                              f"{n_slots * slot_dim + 5} ({n_slots} slots of {slot_dim}, 4 proprio, 1)")

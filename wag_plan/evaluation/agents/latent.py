@@ -1,4 +1,4 @@
-"""Planning agents: the lower bounds (noop, random) and the latent world-model planner.
+"""The latent world-model planner: a ``planners`` optimiser over a world model's latent rollouts.
 
 Every agent receives a :class:`~wag_plan.evaluation.protocol.PlanRequest` (arrays of
 observations only) and returns relative env actions ``(n, steps, 2)``. The env clips
@@ -18,11 +18,11 @@ from torch import Tensor
 
 from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW
 from planners import ActionBounds
+from wag_plan.evaluation.agents.planning import bounded
 from wag_plan.evaluation.config import ProtocolConfig, RuntimeConfig
-from wag_plan.evaluation.cost_history import CostTrace
-from wag_plan.evaluation.costs import LatentCost, blocks_in_budget
-from wag_plan.evaluation.planning import bounded
 from wag_plan.evaluation.protocol import LatentState, LatentWorldModel, PlanRequest
+from wag_plan.evaluation.report.cost_history import CostTrace
+from wag_plan.evaluation.world_model.costs import LatentCost, blocks_in_budget
 
 GPU_ROLLOUT_CHUNK = 16_384
 
@@ -66,51 +66,6 @@ def _near_proposal(cost_fn: Callable[[Tensor], Tensor], proposal: Tensor, weight
         return cost_fn(actions) + weight * distance
 
     return cost
-
-
-class NoopAgent:
-    """Zero relative actions: the PD target is the agent's own position (a lower bound)."""
-
-    name = "noop"
-    privileged = False
-    observes_state = False
-
-    def __init__(self, protocol: ProtocolConfig) -> None:
-        self.steps = protocol.steps_per_plan
-
-    def reset(self, seed: int) -> None:
-        pass
-
-    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
-        return np.zeros((request.n, self.steps, 2))
-
-
-class RandomAgent:
-    """Random relative actions drawn from the data's action statistics, N(mean, std) per step.
-
-    The same draw for an episode whichever other episodes share its batch: the
-    stream is named by (seed, plan index, episode index).
-    """
-
-    name = "random"
-    privileged = False
-    observes_state = False
-
-    def __init__(self, protocol: ProtocolConfig, action_mean: np.ndarray, action_std: np.ndarray) -> None:
-        self.steps = protocol.steps_per_plan
-        self.mean = np.asarray(action_mean, dtype=np.float64).reshape(2)
-        self.std = np.asarray(action_std, dtype=np.float64).reshape(2)
-        self.seed = 0
-
-    def reset(self, seed: int) -> None:
-        self.seed = int(seed)
-
-    def plan(self, request: PlanRequest, plan_index: int) -> np.ndarray:
-        out = np.empty((request.n, self.steps, 2))
-        for row, pid in enumerate(request.problem_ids):
-            rng = np.random.default_rng([self.seed, plan_index, int(pid)])
-            out[row] = self.mean + self.std * rng.standard_normal((self.steps, 2))
-        return out
 
 
 class LatentPlanningAgent:
@@ -182,7 +137,7 @@ class LatentPlanningAgent:
     def _rollout_cost(self, history: LatentState, history_actions: Tensor, candidates: Tensor, goal: LatentState,
                       final_only: bool, steps: Tensor | None = None) -> Tensor:
         """The latent cost (B,) of the rollout of ``candidates`` (B, H, A); for an ensemble of predictors
-        (``member_rollouts``, see evaluation.ensemble) the mean of every member's cost."""
+        (``member_rollouts``, see evaluation.world_model.ensemble) the mean of every member's cost."""
         member_rollouts = getattr(self.model, "member_rollouts", None)
         if member_rollouts is None:
             predicted = self.model.rollout(history, history_actions, candidates, final_only=final_only)
