@@ -98,3 +98,10 @@ def test_compare_reads_results_of_a_removed_option(checkpoint, tmp_path, capsys)
     assert main(["compare", str(old), str(new)]) == 0
     split = "A alone solved 0, B alone 1" if solved else "A alone solved 1, B alone 0"
     assert f"{split} of 3 paired episodes" in capsys.readouterr().out
+
+
+def test_every_model_and_lower_bound_has_a_builder():
+    from wag_plan.evaluation.agents.build import BY_MODEL, LOWER_BOUNDS
+    from wag_plan.evaluation.config import MODEL_FREE_PLANNERS, MODEL_NAMES
+
+    assert set(BY_MODEL) == set(MODEL_NAMES) and set(LOWER_BOUNDS) == set(MODEL_FREE_PLANNERS)

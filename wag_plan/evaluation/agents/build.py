@@ -40,6 +40,7 @@ SIMULATOR_PLANNING = "plans with the TRUE simulator on private worlds restored f
 Built = tuple[Any, dict[str, Any], dict[str, str]]
 """(agent, its results.json header entries, {checkpoint file: content digest})."""
 
+
 def _action_stats(bundle: EpisodeBundle) -> tuple[np.ndarray, np.ndarray]:
     mean, std = bundle.meta.get("action_rel_mean"), bundle.meta.get("action_rel_std")
     if mean is None or std is None:
