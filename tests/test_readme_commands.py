@@ -152,16 +152,18 @@ def test_readme_links_resolve():
     assert picture.stat().st_size < 300_000
 
 
-def test_readme_python_blocks_run(monkeypatch, capsys):
-    """The Python API snippets run as written (from the repository root, on the shipped checkpoint)."""
-    monkeypatch.chdir(ROOT)
+def test_readme_python_blocks_run(tmp_path, monkeypatch, capsys, one_torch_thread):
+    """The Python API snippets run as written, on the shipped checkpoint, writing into a scratch folder."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "checkpoints").symlink_to(ROOT / "checkpoints", target_is_directory=True)
     blocks = code_blocks(readme_text(), ("python",))
-    assert len(blocks) >= 3
+    assert len(blocks) >= 5
     for block in blocks:
         exec(compile(block, "README.md", "exec"), {"__name__": "readme"})
     printed = capsys.readouterr().out
     assert "torch.Size([4, 3, 2]) torch.Size([4]) torch.Size([30, 4])" in printed
     assert "torch.Size([1, 5, 4, 128]) torch.Size([1, 5, 4])" in printed
+    assert (tmp_path / "results" / "api" / "results.json").is_file()
 
 
 def _smoke_argv(argv: list[str], results: list[str]) -> list[str]:
