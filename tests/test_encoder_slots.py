@@ -100,7 +100,7 @@ def test_stale_cache_refused(data, tmp_path):
     cache = load_slot_cache(data, state_enc.encoder_hash())
     st = np.load(data / "val" / "state.npy")[:3]
     assert np.allclose(cache["val"][:3], state_enc.encode(state=st).numpy(), atol=2e-2)
-    other = StateEncoder.from_checkpoint({**state_enc.checkpoint(), "config": {"seed": 1}})
+    other = StateEncoder.from_checkpoint({**state_enc.checkpoint(), "config": {"embedding_seed": 1}})
     other = StateEncoder(other.config)
     assert other.encoder_hash() != state_enc.encoder_hash()
     with pytest.raises(StaleSlotCacheError, match="no complete slot cache"):

@@ -1,4 +1,7 @@
-"""The state encoder: shapes, determinism, tokens move with (and only with) their object."""
+"""The state encoder: shapes, determinism, tokens move with (and only with) their object, slot
+distance = pose distance in success units, the pose encoder's slots for the same poses."""
+
+import math
 
 import numpy as np
 import pytest
@@ -42,8 +45,58 @@ def test_tokens_change_iff_object_moves(column, moved_slot):
     change = (a - b).abs().amax(dim=(0, 2))
     for k in range(4):
         assert (change[k] > 1e-3) == (k == moved_slot), (k, change)
-    # Goal zone and block share one pose embedding: a block on the goal pose has the goal's token.
+    # Goal zone and block share one layout: a block on the goal pose holds the goal's pose features.
     on_goal = s[:1].copy()
     on_goal[0, 2:5] = (256.0, 256.0, np.pi / 4)
     tok = enc.encode(state=on_goal)
-    assert torch.allclose(tok[0, 1], tok[0, 2], atol=1e-5)
+    features = enc.embedding[:, :4]
+    assert torch.allclose(tok[0, 1] @ features, tok[0, 2] @ features, atol=1e-5)
+
+
+def test_slot_distance_is_the_pose_distance_in_success_units():
+    """Squared slot distance = |d agent|^2 / 20^2 + |d block|^2 / 20^2 + (2 sin(da / 2) / (pi/9))^2,
+    the same slots as the pose encoder's for the same poses, and the poses read back exactly."""
+    from wag_plan.encoders.pose_encoder import PoseSlotEncoder
+
+    enc = StateEncoder()
+    a = torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 5.0, -2.0]])
+    b = torch.tensor([[130.0, 80.0, 310.0, 230.0, 2.9, 0.0, 0.0]])
+    sa, sb = enc.encode(state=a), enc.encode(state=b)
+    expected = (30 ** 2 + 40 ** 2 + 10 ** 2 + 20 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(2.6 / 2)) ** 2
+    assert float((sa - sb).square().sum()) == pytest.approx(expected, rel=1e-5)
+    assert torch.allclose(sa, PoseSlotEncoder().slots_from_poses(a), atol=1e-6)
+    back = enc.poses_from_slots(sb)
+    assert torch.allclose(back[0, :4], b[0, :4], atol=1e-3) and float(back[0, 4]) == pytest.approx(2.9, abs=1e-5)
+    assert enc.metric_slots
+
+
+def test_the_latent_cost_on_state_tokens_is_the_squared_pose_error():
+    from types import SimpleNamespace
+
+    from wag_plan.evaluation.config import LatentCostConfig
+    from wag_plan.evaluation.protocol import LatentState
+    from wag_plan.evaluation.world_model.costs import LatentCost
+    from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
+    from wag_plan.model.normalization import NormStats
+
+    enc = StateEncoder()
+    a = torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 0, 0]])
+    b = torch.tensor([[110.0, 120.0, 300.0, 262.0, 0.5, 0, 0]])
+    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4, slot_mean=tuple(np.random.default_rng(0).normal(size=512)),
+                      slot_std=0.37)
+    cfg = SimpleNamespace(history_len=1, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
+    model = EncoderPredictorModel(enc, SimpleNamespace(config=cfg), stats, torch.device("cpu"))
+    sa, sb = (stats.normalize_slots(enc.encode(state=p)) for p in (a, b))
+    cost = LatentCost(LatentCostConfig(proprio_weight=0.0), slot_scale=model.slot_cost_scale)
+    zeros = torch.zeros(1, 4)
+    expected = (10 ** 2 + 12 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(0.1)) ** 2
+    assert float(cost(LatentState(sa, zeros), LatentState(sb, zeros))) == pytest.approx(expected, rel=1e-4)
+
+
+def test_a_random_fourier_state_encoder_is_refused_naming_the_command(tmp_path):
+    old = {"kind": "state_encoder", "config": {"n_slots": 4, "slot_dim": 128, "frequency_scale": 6.0, "seed": 0},
+           "state_dict": {"w_pose": torch.zeros(4, 128)}, "info": {}}
+    save_torch_atomic(tmp_path / "old.pt", old)
+    with pytest.raises(ValueError, match="random Fourier.*train-encoder --kind state"):
+        load_encoder(tmp_path / "old.pt")

@@ -110,7 +110,7 @@ def test_bad_input_gives_clear_errors(checkpoint, tmp_path, capsys):
     from wag_plan.encoders import StateEncoder, StateEncoderConfig
 
     shutil.copy(checkpoint / "wag.pt", broken / "wag.pt")
-    save_torch_atomic(broken / "encoder.pt", StateEncoder(StateEncoderConfig(seed=1)).checkpoint())
+    save_torch_atomic(broken / "encoder.pt", StateEncoder(StateEncoderConfig(embedding_seed=1)).checkpoint())
     code, err = run(broken)
     assert code == 2 and "mismatched" in err
 

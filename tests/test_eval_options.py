@@ -79,6 +79,9 @@ def test_results_written_before_the_removal_keep_their_fingerprint(planner, chec
                  "--out", str(out), *FAST]) == 0
     config = json.loads((out / "seeds" / "seed_0.json").read_text())["config"]
     config.pop("files")
+    # The tiny checkpoint's state encoder has had metric slots since f9f5d1d (the pose encoder's
+    # layout), so its cost records slot_scale, as results of a metric encoder did then.
+    assert config["cost"].pop("slot_scale") > 0 and config["cost"].pop("slot_scale_note")
     assert config == json.loads(OLD_CONFIGS.read_text())[planner]
 
 

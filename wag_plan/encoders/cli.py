@@ -21,7 +21,7 @@ def _train(args: argparse.Namespace) -> int:
     _threads(args)
     if args.kind == "state":
         from wag_plan.encoders.state_encoder import StateEncoder, StateEncoderConfig
-        enc = StateEncoder(StateEncoderConfig(seed=args.seed))
+        enc = StateEncoder(StateEncoderConfig(embedding_seed=args.seed))
         save_torch_atomic(args.out, enc.checkpoint({"objective": "state"}))
         print(f"wrote state encoder {args.out} (hash {enc.encoder_hash()}); it has nothing to train")
         return 0

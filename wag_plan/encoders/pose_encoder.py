@@ -8,17 +8,8 @@
          keypoints                                                           (B, 5) pose
       -> slots (B, 4, 128): a fixed orthonormal embedding of per-slot pose features
 
-The slot features (before the embedding) are, with s = ``pos_scale_px`` and r = 1 / ``angle_scale_rad``:
-
-    background: (0, 0, 0, 0)                 constant (nothing in PushT moves it)
-    goal zone:  block features of the goal-zone pose   constant (the zone is fixed)
-    block:      w * ((x - 256) / s, (y - 256) / s, r cos a, r sin a)
-    agent:      ((x - 256) / s, (y - 256) / s, 0, 0)
-
-plus a constant one-hot slot identity, so each slot's direction is its own (the KNN graph reads
-cosines). The embedding is orthonormal, so the squared distance between two frames' slots is
-``(|d agent|^2 + w^2 |d block|^2) / s^2 + w^2 (2 r sin(da / 2))^2``: it grows with every pose
-error, monotonically in the angle up to pi, and weighs 20 px like pi/9 as the success criterion does.
+The slot layout (features, embedding, metric) is ``pose_slots``'s, shared with the state encoder:
+the squared distance between two frames' slots is their pose error in units of the success thresholds.
 
 Trained by regression of the keypoints on frames with known poses (random renders and, where given,
 a dataset's frames: the simulator's poses supervise training, never planning). ``decode`` draws each
@@ -36,8 +27,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from envs.geometry import GOAL_ZONE_POSE, SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, WORLD_SIZE
+from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, WORLD_SIZE
 from envs.render import PushTRenderer
+from wag_plan.encoders import pose_slots
+from wag_plan.encoders.pose_slots import N_SLOTS, pose_embedding
 from wag_plan.encoders.protocol import hash_config_and_weights
 from wag_plan.encoders.slot_attention import pixels_to_tensor
 
@@ -47,8 +40,6 @@ POSE_KIND = "pose_encoder"
 # crossbar ends, its middle, and two points down the stem. Spread over the whole T, so the fitted
 # angle averages the error of far-apart points.
 BLOCK_KEYPOINTS = np.array([(-50.0, 15.0), (0.0, 15.0), (50.0, 15.0), (0.0, 60.0), (0.0, 105.0)])
-N_FEATURES = 4   # per-slot pose features before the embedding
-N_SLOTS = 4
 
 
 @dataclass(frozen=True)
@@ -66,10 +57,7 @@ class PoseEncoderConfig:
     def __post_init__(self) -> None:
         if self.image_size % self.stride:
             raise ValueError(f"image_size {self.image_size} must be divisible by stride {self.stride}")
-        if self.slot_dim < N_FEATURES + N_SLOTS:
-            raise ValueError(f"slot_dim must be >= {N_FEATURES + N_SLOTS}, got {self.slot_dim}")
-        if self.pos_scale_px <= 0 or self.angle_scale_rad <= 0 or self.block_weight <= 0:
-            raise ValueError("pos_scale_px, angle_scale_rad and block_weight must be > 0")
+        pose_slots.check_scales(self)
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
 
     @property
@@ -109,13 +97,6 @@ def fit_block_pose(points: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, angle], dim=-1)
 
 
-def _embedding(config: PoseEncoderConfig) -> torch.Tensor:
-    """(slot_dim, N_FEATURES + N_SLOTS) orthonormal columns: pose features, then the slot identity."""
-    g = torch.Generator().manual_seed(config.embedding_seed)
-    q, _ = torch.linalg.qr(torch.randn(config.slot_dim, N_FEATURES + N_SLOTS, generator=g, dtype=torch.float64))
-    return q.to(torch.float32)
-
-
 class PoseSlotEncoder(nn.Module):
     """Keypoint CNN + pose slots. Implements :class:`~wag_plan.encoders.protocol.ObjectEncoder`."""
 
@@ -144,7 +125,7 @@ class PoseSlotEncoder(nn.Module):
         self.cnn = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         cells = (torch.arange(config.grid, dtype=torch.float32) + 0.5) * (WORLD_SIZE / config.grid)
         self.register_buffer("cell_centres", cells, persistent=False)
-        self.register_buffer("embedding", _embedding(config), persistent=False)
+        self.register_buffer("embedding", pose_embedding(config), persistent=False)
         self._renderer: PushTRenderer | None = None
 
     @property
@@ -180,38 +161,16 @@ class PoseSlotEncoder(nn.Module):
         return torch.cat([kp[:, 0], fit_block_pose(kp[:, 1:])], dim=-1)
 
     def pose_features(self, poses: torch.Tensor) -> torch.Tensor:
-        """(B, >=5) poses -> (B, 4 slots, N_FEATURES) the features described in the module doc."""
-        c = self.config
-        half = WORLD_SIZE / 2
-
-        def block(x: torch.Tensor, y: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-            r = 1.0 / c.angle_scale_rad
-            return c.block_weight * torch.stack([(x - half) / c.pos_scale_px, (y - half) / c.pos_scale_px,
-                                                 r * torch.cos(a), r * torch.sin(a)], dim=-1)
-
-        ax, ay, bx, by, ang = (poses[:, i] for i in range(5))
-        zeros = torch.zeros_like(ax)
-        agent = torch.stack([(ax - half) / c.pos_scale_px, (ay - half) / c.pos_scale_px, zeros, zeros], dim=-1)
-        goal = block(*(torch.full_like(ax, float(v)) for v in GOAL_ZONE_POSE))
-        return torch.stack([torch.zeros_like(agent), goal, block(bx, by, ang), agent], dim=1)
+        """(B, >=5) poses -> (B, 4 slots, N_FEATURES) (``pose_slots.pose_features``)."""
+        return pose_slots.pose_features(poses, self.config)
 
     def slots_from_poses(self, poses: torch.Tensor) -> torch.Tensor:
         """(B, >=5) poses -> (B, 4, slot_dim) slots."""
-        feats = self.pose_features(poses.to(torch.float32))
-        ident = torch.eye(N_SLOTS, device=feats.device).expand(len(feats), -1, -1)
-        return torch.cat([feats, ident], dim=-1) @ self.embedding.T
+        return pose_slots.slots_from_poses(poses, self.config, self.embedding)
 
     def poses_from_slots(self, slots: torch.Tensor) -> torch.Tensor:
-        """(..., 4, slot_dim) -> (..., 5) the poses the agent and block slots hold (the inverse of
-        ``slots_from_poses`` on encoded slots; a least-squares reading of predicted ones)."""
-        c = self.config
-        feats = slots.to(torch.float32) @ self.embedding[:, :N_FEATURES]        # (..., 4, N_FEATURES)
-        half = WORLD_SIZE / 2
-        agent = feats[..., 3, 0:2] * c.pos_scale_px + half
-        block = feats[..., 2, :] / c.block_weight
-        xy = block[..., 0:2] * c.pos_scale_px + half
-        angle = torch.atan2(block[..., 3], block[..., 2])
-        return torch.cat([agent, xy, angle[..., None]], dim=-1)
+        """(..., 4, slot_dim) -> (..., 5) the poses the agent and block slots hold (``pose_slots.poses_from_slots``)."""
+        return pose_slots.poses_from_slots(slots, self.config, self.embedding)
 
     # --- the ObjectEncoder protocol -----------------------------------------------------------
     @torch.inference_mode()
