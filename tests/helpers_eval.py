@@ -87,7 +87,7 @@ def write_tiny_checkpoint(out_dir: str | Path, dataset_dir: str | Path, models: 
 
     from wag_plan.atomic_io import save_torch_atomic
     from wag_plan.encoders import StateEncoder
-    from wag_plan.model import CJepaConfig, NormStats, WagConfig, build_predictor, checkpoint_dict
+    from wag_plan.model import CJepaConfig, MlpConfig, NormStats, WagConfig, build_predictor, checkpoint_dict
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,7 +96,8 @@ def write_tiny_checkpoint(out_dir: str | Path, dataset_dir: str | Path, models: 
     meta = json.loads((Path(dataset_dir) / "meta.json").read_text())
     stats = NormStats.from_dataset_meta(meta, frameskip=5)
     configs = {"wag": WagConfig(mlp_width=32, proprio_head_width=16),
-               "cjepa": CJepaConfig(depth=1, n_heads=4, mlp_width=32, dropout=0.0)}
+               "cjepa": CJepaConfig(depth=1, n_heads=4, mlp_width=32, dropout=0.0),
+               "mlp": MlpConfig(width=32, hidden_layers=1)}
     for name in models:
         torch.manual_seed(seed)
         predictor = build_predictor(configs[name])

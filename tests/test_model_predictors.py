@@ -1,4 +1,4 @@
-"""Both predictors: rollout shapes and semantics, shape errors, the loss targets, every ablation switch,
+"""The predictors (WaG, C-JEPA, the MLP baseline): rollout shapes and semantics, shape errors, the loss targets, every ablation switch,
 and checkpoints."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from wag_plan.atomic_io import save_torch_atomic
-from wag_plan.model import (CJepaConfig, CJepaPredictor, NormStats, WagConfig, WagPredictor, WindowBatch,
-                            build_predictor, checkpoint_dict, load_predictor)
+from wag_plan.model import (CJepaConfig, CJepaPredictor, MlpConfig, MlpPredictor, NormStats, WagConfig, WagPredictor,
+                            WindowBatch, build_predictor, checkpoint_dict, load_predictor)
 from wag_plan.model.tokens import action_index, proprio_index
 
 DIM = 16
@@ -19,6 +19,8 @@ DIM = 16
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 TINY_WAG = dict(slot_dim=DIM, mlp_width=32, proprio_head_width=16)
 TINY_CJEPA = dict(slot_dim=DIM, depth=1, n_heads=2, mlp_width=32)
+# history_len 3 only to share the tests' windows: the MLP reads the last frame.
+TINY_MLP = dict(slot_dim=DIM, width=32, hidden_layers=2, history_len=3)
 
 
 def _history(batch: int, horizon: int = 5, seed: int = 0) -> tuple[torch.Tensor, ...]:
@@ -37,7 +39,17 @@ def _models() -> list[torch.nn.Module]:
     torch.manual_seed(0)
     return [WagPredictor(WagConfig(**TINY_WAG)).eval(),
             WagPredictor(WagConfig(**TINY_WAG, beyond_horizon="slide")).eval(),
-            CJepaPredictor(CJepaConfig(**TINY_CJEPA)).eval()]
+            CJepaPredictor(CJepaConfig(**TINY_CJEPA)).eval(),
+            _perturbed(MlpPredictor(MlpConfig(**TINY_MLP))).eval()]
+
+
+def _perturbed(model: torch.nn.Module) -> torch.nn.Module:
+    """The MLP's last layer starts at zero (it copies the last frame): give it weights, so that
+    what the tests compare depends on the inputs."""
+    with torch.no_grad():
+        for param in model.parameters():
+            param.add_(torch.randn_like(param) * 0.1)
+    return model
 
 
 @pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
@@ -57,7 +69,7 @@ def test_rollout_shapes_and_the_given_action_tokens(index: int) -> None:
     torch.testing.assert_close(tokens[:, :-1, action_index(4)], action_tokens)
 
 
-@pytest.mark.parametrize("index", range(2), ids=["wag", "wag-slide"])
+@pytest.mark.parametrize("index", [0, 1, 3], ids=["wag", "wag-slide", "mlp"])
 def test_later_candidate_blocks_do_not_change_earlier_frames(index: int) -> None:
     model = _models()[index]
     slots, proprio, actions, candidates = _history(4, horizon=5)
@@ -83,7 +95,7 @@ def test_cjepa_causal_attention_keeps_frames_causal() -> None:
     assert not torch.allclose(a.slots[:, 2], b.slots[:, 2])
 
 
-@pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
+@pytest.mark.parametrize("index", range(4), ids=["wag", "wag-slide", "cjepa", "mlp"])
 def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> None:
     model = _models()[index]
     history = _history(7, horizon=5)
@@ -93,11 +105,11 @@ def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> Non
     assert final.slots.shape == (7, 1, 4, DIM) and final.proprio.shape == (7, 1, 4)
     torch.testing.assert_close(final.slots, full.slots[:, -1:])
     torch.testing.assert_close(final.proprio, full.proprio[:, -1:])
-    with pytest.raises(ValueError, match="every predicted frame"):
+    with pytest.raises(ValueError, match="every predicted frame|no token embedding"):
         model.rollout_tokens(final)
 
 
-@pytest.mark.parametrize("index", range(3), ids=["wag", "wag-slide", "cjepa"])
+@pytest.mark.parametrize("index", range(4), ids=["wag", "wag-slide", "cjepa", "mlp"])
 def test_a_shared_history_equals_a_repeated_one(index: int) -> None:
     model = _models()[index]
     slots, proprio, actions, candidates = _history(1, horizon=4)
@@ -268,7 +280,8 @@ def test_cjepa_trains_one_step() -> None:
 STATS = NormStats((0.0,) * 10, (1.0,) * 10, (0.0,) * 4, (1.0,) * 4, slot_mean=(0.5,) * (4 * DIM), slot_std=0.1)
 
 
-@pytest.mark.parametrize("cfg", [WagConfig(**TINY_WAG), CJepaConfig(**TINY_CJEPA)], ids=["wag", "cjepa"])
+@pytest.mark.parametrize("cfg", [WagConfig(**TINY_WAG), CJepaConfig(**TINY_CJEPA), MlpConfig(**TINY_MLP)],
+                         ids=["wag", "cjepa", "mlp"])
 def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
     torch.manual_seed(0)
     model = build_predictor(cfg).eval()
@@ -283,8 +296,8 @@ def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
     if isinstance(cfg, WagConfig):
         sliding = load_predictor(path, beyond_horizon="slide").predictor
         assert sliding.config.beyond_horizon == "slide" and sliding.max_chunk == 3
-    other = WagConfig(**{**TINY_WAG, "mlp_width": 64}) if isinstance(cfg, WagConfig) else \
-        CJepaConfig(**{**TINY_CJEPA, "depth": 2})
+    other = {WagConfig: WagConfig(**{**TINY_WAG, "mlp_width": 64}), CJepaConfig: CJepaConfig(**{**TINY_CJEPA, "depth": 2}),
+             MlpConfig: MlpConfig(**{**TINY_MLP, "width": 64})}[type(cfg)]
     with pytest.raises(ValueError, match="different config") as err:
         load_predictor(path, requested=other)
     assert "saved:" in str(err.value) and "requested:" in str(err.value)

@@ -56,7 +56,7 @@ def _register_evaluate(subparsers: argparse._SubParsersAction) -> None:
     g = p.add_argument_group("protocol")
     g.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="S")
     g.add_argument("--checkpoint", type=Path, default=Path("checkpoints/pusht"), metavar="DIR",
-                   help="encoder.pt, wag.pt / cjepa.pt, episodes.npz")
+                   help="encoder.pt, wag.pt / cjepa.pt / mlp.pt, episodes.npz")
     g.add_argument("--episodes-file", type=Path, default=None, metavar="NPZ",
                    help="episode bundle (default CHECKPOINT/episodes.npz)")
     g.add_argument("--episodes", type=int, default=d.episodes_per_seed, metavar="N",

@@ -15,7 +15,7 @@ from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX
 
 PLANNER_NAMES: tuple[str, ...] = ("cem", "mppi", "icem", "shooting", "cem-policy", "icem-policy", "policy", "random",
                                   "noop")
-MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "oracle", "oracle-latent")
+MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "mlp", "oracle", "oracle-latent")
 # Models that plan with the true simulator (privileged baselines): the oracle scores the true
 # outcome's state, the latent oracle its rendered frame's latents (evaluation.agents.true_dynamics).
 SIMULATOR_MODELS: tuple[str, ...] = ("oracle", "oracle-latent")

@@ -67,9 +67,9 @@ class EvaluateOptions:
         if self.model == "oracle" or self.planner in MODEL_FREE_PLANNERS:
             raise ValueError(f"--cost pose scores latent rollouts, but --model {self.model} --planner {self.planner} "
                              "scores none (the oracle plans on the true state's cost); drop --cost pose")
-        if self.model == "cjepa":
+        if self.model in ("cjepa", "mlp"):
             raise ValueError("--cost pose reads the WaG predictor's rollouts; its readouts are not fitted for "
-                             "--model cjepa")
+                             f"--model {self.model}")
         if self.ensemble:
             raise ValueError("--cost pose has a readout fitted on one predictor's rollouts; drop --ensemble")
 

@@ -1,4 +1,4 @@
-"""Latent predictors over object slots: World-as-Graph (WaG) and the C-JEPA baseline.
+"""Latent predictors over object slots: World-as-Graph (WaG), the C-JEPA baseline and the MLP baseline.
 
 Planner usage::
 
@@ -15,11 +15,12 @@ Slots, proprio and actions are normalised with ``loaded.stats`` (``normalize_slo
 
 from wag_plan.model.checkpoint import LoadedPredictor, build_predictor, checkpoint_dict, load_predictor
 from wag_plan.model.cjepa import CJepaPredictor
-from wag_plan.model.config import CJepaConfig, PredictorConfig, WagConfig, config_from_dict
+from wag_plan.model.config import CJepaConfig, MlpConfig, PredictorConfig, WagConfig, config_from_dict
 from wag_plan.model.graph import CompleteGraph, Graph, KnnGraph, UniformIidGraph, UniformSubsetGraph
 from wag_plan.model.masking import (BatchShard, CentralityMasker, MaskToken, NoMasker, RandomMasker,
                                     TemporalDynamicsMasker)
 from wag_plan.model.memory_predictor import DirectFuturePredictor, MemoryPredictor
+from wag_plan.model.mlp import MlpPredictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, LossParts, Rollout, WindowBatch
 from wag_plan.model.tgnn import EdgeMlpGnn, NeighbourMean, NodeGru, TemporalGnn, TransitionEncoder
@@ -28,6 +29,7 @@ from wag_plan.model.wag import WagPredictor
 __all__ = [
     "BatchShard", "CJepaConfig", "CJepaPredictor", "CentralityMasker", "CompleteGraph", "DirectFuturePredictor",
     "Graph", "KnnGraph", "LatentPredictor", "LoadedPredictor", "LossParts", "MaskToken", "MemoryPredictor",
+    "MlpConfig", "MlpPredictor",
     "EdgeMlpGnn", "NeighbourMean", "NoMasker", "NodeGru", "NormStats", "PredictorConfig", "RandomMasker", "Rollout",
     "TemporalDynamicsMasker", "TemporalGnn", "TransitionEncoder", "UniformIidGraph", "UniformSubsetGraph",
     "WagConfig", "WagPredictor", "WindowBatch", "build_predictor", "checkpoint_dict", "config_from_dict",

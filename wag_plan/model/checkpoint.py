@@ -1,7 +1,7 @@
 """Predictor checkpoints: build from a config, save, and load with checks.
 
 A checkpoint is a dict (loadable with ``weights_only=True``) holding:
-  kind="predictor", config (plain dict, ``predictor`` = "wag" | "cjepa"),
+  kind="predictor", config (plain dict, ``predictor`` = "wag" | "cjepa" | "mlp"),
   norm_stats (action / proprio mean and std), encoder_hash (the slot cache it
   was trained on), epoch, val_loss, state_dict; ``last.pt`` adds the training
   state (optimizer, history) under "training".
@@ -18,7 +18,8 @@ import torch
 
 from wag_plan.atomic_io import check_config_matches, load_torch_checked
 from wag_plan.model.cjepa import CJepaPredictor
-from wag_plan.model.config import CJepaConfig, PredictorConfig, WagConfig, config_from_dict
+from wag_plan.model.config import CJepaConfig, MlpConfig, PredictorConfig, WagConfig, config_from_dict
+from wag_plan.model.mlp import MlpPredictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor
 from wag_plan.model.wag import WagPredictor
@@ -32,6 +33,8 @@ def build_predictor(config: PredictorConfig) -> LatentPredictor:
         return WagPredictor(config)
     if isinstance(config, CJepaConfig):
         return CJepaPredictor(config)
+    if isinstance(config, MlpConfig):
+        return MlpPredictor(config)
     raise TypeError(f"not a predictor config: {type(config).__name__}")
 
 
@@ -66,19 +69,26 @@ class LoadedPredictor:
 
 
 def load_predictor(path: str | os.PathLike, requested: PredictorConfig | dict[str, Any] | None = None,
-                   device: str | torch.device = "cpu", beyond_horizon: str | None = None) -> LoadedPredictor:
+                   device: str | torch.device = "cpu", beyond_horizon: str | None = None,
+                   token_layout: tuple[int, int] | None = None) -> LoadedPredictor:
     """Load a predictor checkpoint (``best.pt`` or ``last.pt``).
 
     ``requested``: the config the caller expects; a checkpoint trained with a
     different one is refused, showing both. None accepts the saved config.
     ``beyond_horizon``: for a WaG predictor, override how rollouts longer than
     T_p go on ("memory" | "slide"); it changes no weight, only the rollout.
+    ``token_layout``: (n_slots, slot_dim) of the slots it will be given (the encoder's); a
+    predictor trained on another layout is refused.
     """
     checkpoint = load_torch_checked(path, PREDICTOR_KIND)
     saved = checkpoint.get("config")
     if not isinstance(saved, dict):
         raise ValueError(f"{path}: predictor checkpoint without a config")
     config = config_from_dict(saved)
+    if token_layout is not None and (config.n_slots, config.slot_dim) != tuple(token_layout):
+        raise ValueError(f"{path}: a {saved['predictor']} predictor trained on tokens of {config.n_slots} slots x "
+                         f"{config.slot_dim}, but these are {token_layout[0]} x {token_layout[1]}; train it on "
+                         "this encoder's slot cache (`wag-plan encode`, then `wag-plan train --data DATA`)")
     if requested is not None:
         wanted = requested if isinstance(requested, dict) else requested.to_dict()
         # Compared as loaded: a field the checkpoint predates takes its default, as it does in the model.

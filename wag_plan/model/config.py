@@ -1,4 +1,4 @@
-"""Frozen configurations of the two latent predictors, with the paper's PushT defaults.
+"""Frozen configurations of the latent predictors (WaG, C-JEPA, the MLP baseline), with the paper's PushT defaults.
 
 One dataclass a predictor. Each is flat (no nesting) so that a checkpoint can
 store it as a plain dict and :func:`wag_plan.atomic_io.check_config_matches`
@@ -22,6 +22,7 @@ BeyondHorizon = Literal["memory", "slide"]
 AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
 MessageKind = Literal["node", "edge"]
+Activation = Literal["gelu", "relu"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
 MASKING_KINDS: tuple[str, ...] = ("centrality", "temporal", "random", "none")
@@ -30,6 +31,7 @@ BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 MESSAGE_KINDS: tuple[str, ...] = ("node", "edge")
+ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
 
 # WagConfig fields that choose how the graph is built, not what weights the model has:
 # `train --init-from` may change them (e.g. fine-tune a K = 2 predictor with K = 5).
@@ -197,8 +199,47 @@ class CJepaConfig:
         return {"predictor": "cjepa", **dataclasses.asdict(self)}
 
 
-PredictorConfig = Union[WagConfig, CJepaConfig]
-_CONFIG_CLASSES: dict[str, type] = {"wag": WagConfig, "cjepa": CJepaConfig}
+@dataclass(frozen=True)
+class MlpConfig:
+    """The plain residual MLP baseline: per action block, the last frame's tokens (slots flattened,
+    proprio) and the block -> the change of those tokens; rolled out block by block on its own
+    predictions. Not in the paper: the baseline any graph model must beat (issue 32's probe:
+    3 x 512 GELU, predicting one block from the current state).
+
+    history_len: frames of the window before the first predicted one; only the last is read (1 =
+      the probe's single-state input; more only shortens the windows).
+    width / hidden_layers / activation: the MLP.
+    """
+
+    n_slots: int = 4
+    slot_dim: int = 128
+    proprio_dim: int = 4
+    frameskip: int = 5
+    history_len: int = 1
+    pred_len: int = 1  # T_p: blocks of the multi-step training loss, each from the model's own prediction
+    width: int = 512
+    hidden_layers: int = 3
+    activation: Activation = "gelu"
+    proprio_loss_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_choice("activation", self.activation, ACTIVATIONS)
+        _check_positive(n_slots=self.n_slots, slot_dim=self.slot_dim, proprio_dim=self.proprio_dim,
+                        frameskip=self.frameskip, history_len=self.history_len, pred_len=self.pred_len,
+                        width=self.width, hidden_layers=self.hidden_layers)
+        if self.proprio_loss_weight < 0:
+            raise ValueError(f"proprio_loss_weight must be >= 0, got {self.proprio_loss_weight}")
+
+    @property
+    def action_dim(self) -> int:
+        return 2 * self.frameskip
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"predictor": "mlp", **dataclasses.asdict(self)}
+
+
+PredictorConfig = Union[WagConfig, CJepaConfig, MlpConfig]
+_CONFIG_CLASSES: dict[str, type] = {"wag": WagConfig, "cjepa": CJepaConfig, "mlp": MlpConfig}
 
 
 def config_from_dict(data: dict[str, Any]) -> PredictorConfig:

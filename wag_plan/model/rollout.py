@@ -151,7 +151,7 @@ def masked_state_loss(pred_slots: Tensor, slots: Tensor, slot_mask: Tensor) -> T
 
 
 class LatentPredictor(nn.Module):
-    """Base of the WaG and C-JEPA predictors: the shared rollout around ``predict_chunk``.
+    """Base of the WaG, C-JEPA and MLP predictors: the shared rollout around ``predict_chunk``.
 
     ``forward(window, shard)`` returns the training ``LossParts`` (so that
     DistributedDataParallel wraps the training step); planning calls ``rollout``.
@@ -209,7 +209,8 @@ class LatentPredictor(nn.Module):
                 # action blocks are the ones taken from each of them but the last.
                 slots = torch.cat([slots.expand(batch, -1, -1, -1), chunk_slots], dim=1)[:, -history_len:]
                 proprio = torch.cat([proprio.expand(batch, -1, -1), chunk_proprio], dim=1)[:, -history_len:]
-                actions = torch.cat([actions.expand(batch, -1, -1), next_actions], dim=1)[:, -(history_len - 1):]
+                actions = torch.cat([actions.expand(batch, -1, -1), next_actions], dim=1)
+                actions = actions[:, actions.shape[1] - (history_len - 1):]  # not -(T_h - 1): T_h = 1 keeps none
         return Rollout(torch.cat(predicted_slots, dim=1), torch.cat(predicted_proprio, dim=1), candidate_actions)
 
     def rollout_tokens(self, rollout: Rollout) -> Tensor:

@@ -1,6 +1,6 @@
-"""`wag-plan train`: train a WaG or C-JEPA predictor on a dataset's cached slots.
+"""`wag-plan train`: train a WaG, C-JEPA or MLP predictor on a dataset's cached slots.
 
-Flags map onto the frozen configs (``WagConfig`` / ``CJepaConfig`` and
+Flags map onto the frozen configs (``WagConfig`` / ``CJepaConfig`` / ``MlpConfig`` and
 ``TrainConfig``); a model flag left out keeps the dataclass default, so the
 defaults live in one place. Data-parallel: ``torchrun --nproc_per_node N -m
 wag_plan.cli train ...`` (``--batch-size`` is then the global batch).
@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
-                                   MESSAGE_KINDS, CJepaConfig, WagConfig)
+                                   MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
 from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
@@ -27,16 +27,22 @@ _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "mas
               "action_edges": "action_edges", "messages": "messages"}
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
+# The MLP has no masking and one loss: the masked-state flags do not apply to it.
+_MLP_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip": "frameskip", "mlp_width": "width",
+              "mlp_layers": "hidden_layers", "proprio_loss_weight": "proprio_loss_weight"}
+_PREDICTORS: dict[str, tuple[dict[str, str], type]] = {"wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig),
+                                                       "mlp": (_MLP_FLAGS, MlpConfig)}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
                 "seed", "lr_schedule", "lr_final")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("train", help="train the latent predictor (WaG or C-JEPA) on cached slots",
+    p = subparsers.add_parser("train", help="train the latent predictor (WaG, C-JEPA or the MLP baseline) on cached slots",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
     p.add_argument("--slots-hash", default="auto", help="slot cache DIR/slots/HASH; auto = the single one there")
-    p.add_argument("--predictor", choices=("wag", "cjepa"), default="wag")
+    p.add_argument("--predictor", choices=tuple(_PREDICTORS), default="wag",
+                   help="wag (default), cjepa, or mlp: the residual MLP baseline over the last frame's tokens")
     p.add_argument("--out", type=Path, default=None,
                    help="run directory (default runs/<predictor>); best.pt is the epoch of the lowest val_loss, "
                         "the training objective with its masking (the planner's unmasked rollout loss is "
@@ -83,11 +89,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--lr-final", type=float, default=defaults.lr_final,
                    help="cosine only: the last step's rate as a fraction of the base rate")
 
-    m = p.add_argument_group("model (WagConfig / CJepaConfig; left out = the config default)")
+    m = p.add_argument_group("model (WagConfig / CJepaConfig / MlpConfig; left out = the config default)")
     m.add_argument("--history-len", type=int, help="T_h")
     m.add_argument("--pred-len", type=int, help="T_p")
     m.add_argument("--frameskip", type=int)
-    m.add_argument("--mlp-width", type=int)
+    m.add_argument("--mlp-width", type=int, help="hidden width of the predictor's MLPs (mlp: of the MLP itself)")
+    m.add_argument("--mlp-layers", type=int, help="mlp only: hidden layers")
     m.add_argument("--mask-budget", type=int, help="M")
     m.add_argument("--lambda-mask", type=float)
     m.add_argument("--lambda-futu", type=float)
@@ -112,10 +119,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def model_config_from_args(args: argparse.Namespace) -> WagConfig | CJepaConfig:
-    """The predictor config the flags ask for; a flag of the other predictor is an error."""
-    own, cls = (_WAG_FLAGS, WagConfig) if args.predictor == "wag" else (_CJEPA_FLAGS, CJepaConfig)
-    every = {**_WAG_FLAGS, **_CJEPA_FLAGS}
+def model_config_from_args(args: argparse.Namespace) -> PredictorConfig:
+    """The predictor config the flags ask for; a flag of another predictor is an error naming it."""
+    own, cls = _PREDICTORS[args.predictor]
+    every = {dest: field for flags, _ in _PREDICTORS.values() for dest, field in flags.items()}
     foreign = [f"--{dest.replace('_', '-')}" for dest in every if dest not in own and getattr(args, dest) is not None]
     if args.predictor != "wag":
         foreign += [flag for flag, on in (("--no-tgnn", args.no_tgnn),
@@ -137,7 +144,7 @@ def model_config_from_args(args: argparse.Namespace) -> WagConfig | CJepaConfig:
     return replace(base, **fields)
 
 
-def _saved_config(path: Path) -> WagConfig | CJepaConfig:
+def _saved_config(path: Path) -> PredictorConfig:
     from wag_plan.atomic_io import load_torch_checked
     from wag_plan.model.checkpoint import PREDICTOR_KIND
     from wag_plan.model.config import config_from_dict

@@ -93,9 +93,11 @@ def base_learning_rates(cfg: TrainConfig) -> dict[str, float]:
 
 
 def optimizer_param_groups(model: LatentPredictor, cfg: TrainConfig) -> list[dict[str, Any]]:
-    """Three groups: proprio encoder, action encoder, everything else."""
-    proprio = list(model.tokenizer.proprio_encoder.parameters())
-    action = list(model.tokenizer.action_encoder.parameters())
+    """Three groups: proprio encoder, action encoder, everything else. A predictor without a
+    tokenizer (the MLP reads proprio and actions in its first layer) has empty encoder groups."""
+    tokenizer = getattr(model, "tokenizer", None)
+    proprio = [] if tokenizer is None else list(tokenizer.proprio_encoder.parameters())
+    action = [] if tokenizer is None else list(tokenizer.action_encoder.parameters())
     encoder_ids = {id(p) for p in proprio + action}
     rest = [p for p in model.parameters() if id(p) not in encoder_ids]
     rates = base_learning_rates(cfg)

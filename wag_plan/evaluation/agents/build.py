@@ -2,7 +2,7 @@
 
 :func:`build_agent` returns the agent, the header that describes it in results.json (part of
 the resume fingerprint) and the content digests of the checkpoint files it read. The
-model-free lower bounds (noop, random) need no checkpoint; the latent models (wag, cjepa) load
+model-free lower bounds (noop, random) need no checkpoint; the latent models (wag, cjepa, mlp) load
 the checkpoint's encoder and predictor; the simulator models (oracle, oracle-latent) plan with
 the true simulator, the latent oracle through the checkpoint's encoder and latent cost.
 """
@@ -83,7 +83,7 @@ def _random(opts: EvaluateOptions, bundle: EpisodeBundle) -> tuple[Any, dict[str
 
 
 def _latent(opts: EvaluateOptions, bundle: EpisodeBundle, budget: PlannerConfig, factory: PlannerFactory) -> Built:
-    """WaG or C-JEPA: the checkpoint's encoder and that predictor (``--planner policy``: no search)."""
+    """WaG, C-JEPA or the MLP: the checkpoint's encoder and that predictor (``--planner policy``: no search)."""
     return _latent_agent(opts, bundle, opts.model, with_planner=opts.planner != "policy", factory=factory)
 
 
@@ -127,7 +127,7 @@ LOWER_BOUNDS: dict[str, Callable[[EvaluateOptions, EpisodeBundle], tuple[Any, di
     "noop": _noop, "random": _random}
 # --model -> (opts, bundle, budget, planner factory) -> (agent, header entries, digests).
 BY_MODEL: dict[str, Callable[[EvaluateOptions, EpisodeBundle, PlannerConfig, PlannerFactory], Built]] = {
-    "wag": _latent, "cjepa": _latent, "oracle": _oracle, "oracle-latent": _oracle_latent}
+    "wag": _latent, "cjepa": _latent, "mlp": _latent, "oracle": _oracle, "oracle-latent": _oracle_latent}
 
 
 def _cost_header(cost: LatentCostConfig | OracleCostConfig) -> dict[str, Any]:

@@ -122,7 +122,9 @@ class LatentPlanningAgent:
         goal_state = request.goal_state[:, None] if self.observes_state else None
         history = self.model.encode(request.history_pixels[:, -th:], request.history_proprio[:, -th:], hist_state)
         goal = self.model.encode(request.goal_pixels[:, None], request.goal_proprio[:, None], goal_state)
-        hist_actions = self.model.normalize_actions(request.history_actions[:, -(th - 1):])
+        taken = request.history_actions
+        # Not [-(th - 1):]: a model of one history frame (th = 1, the MLP) takes no action.
+        hist_actions = self.model.normalize_actions(taken[:, taken.shape[1] - (th - 1):])
         return history, hist_actions, goal.take_time(0)
 
     def _chunk(self) -> int | None:

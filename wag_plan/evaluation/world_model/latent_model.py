@@ -6,6 +6,7 @@ Checkpoint directory layout read by :func:`load_latent_model`::
       encoder.pt     an ``ObjectEncoder`` checkpoint (``slot_encoder`` or ``state_encoder``)
       wag.pt         the WaG predictor  (``kind="predictor"``, config.predictor = "wag")
       cjepa.pt       the C-JEPA predictor (config.predictor = "cjepa"), for ``--model cjepa``
+      mlp.pt         the MLP baseline predictor (config.predictor = "mlp"), for ``--model mlp``
       episodes.npz   the evaluation episodes (``wag-plan export-episodes``)
       proposal.pt    optional: the proposal policy (``wag-plan train-proposal``) for
                      ``--planner policy | cem-policy``
@@ -30,7 +31,7 @@ from wag_plan.evaluation.world_model.costs import as_tensor
 
 ENCODER_FILE = "encoder.pt"
 BUNDLE_FILE = "episodes.npz"
-PREDICTOR_FILES = {"wag": "wag.pt", "cjepa": "cjepa.pt"}
+PREDICTOR_FILES = {"wag": "wag.pt", "cjepa": "cjepa.pt", "mlp": "mlp.pt"}
 PROPOSAL_FILE = "proposal.pt"
 STATE_ENCODER_KIND = "state_encoder"
 
@@ -156,11 +157,12 @@ def load_latent_model(checkpoint_dir: str | os.PathLike, model: str, device: tor
 
 
 def load_predictor_for(path: Path, model: str, encoder: Any, device: torch.device) -> Any:
-    """The ``model`` ("wag" | "cjepa") predictor at ``path`` (a ``LoadedPredictor``), refused unless it
-    is of that kind and was trained on the slots of ``encoder``."""
+    """The ``model`` ("wag" | "cjepa" | "mlp") predictor at ``path`` (a ``LoadedPredictor``), refused unless
+    it is of that kind and was trained on the slots of ``encoder`` (their layout first, then their hash)."""
     from wag_plan.model import load_predictor
 
-    loaded = load_predictor(path, device=device)
+    layout = (int(encoder.n_slots), int(encoder.slot_dim)) if hasattr(encoder, "slot_dim") else None
+    loaded = load_predictor(path, device=device, token_layout=layout)
     kind = loaded.raw.get("config", {}).get("predictor")
     if kind != model:
         raise ValueError(f"{path} holds a {kind!r} predictor, expected {model!r}")
