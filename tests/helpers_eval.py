@@ -6,7 +6,7 @@
   check the latent planner's plumbing (z-scoring, chunking, cost direction) without a
   trained network.
 * :func:`write_tiny_checkpoint` - a loadable checkpoint directory: the state encoder, an
-  UNTRAINED tiny predictor (WaG or C-JEPA) and the episode bundle of a dataset.
+  UNTRAINED tiny predictor (WaG, C-JEPA or the MLP) and the episode bundle of a dataset.
 * :func:`encoded_scripted_checkpoint` - a scripted dataset, a tiny WaG checkpoint on it, and the
   dataset's slot cache through that checkpoint's encoder.
 """

@@ -1,5 +1,5 @@
-"""The predictors (WaG, C-JEPA, the MLP baseline): rollout shapes and semantics, shape errors, the loss targets, every ablation switch,
-and checkpoints."""
+"""The predictors (WaG, C-JEPA, the MLP baseline): rollout shapes and semantics, shape errors, the loss
+targets, every ablation switch, and checkpoints."""
 
 from __future__ import annotations
 
@@ -296,7 +296,8 @@ def test_checkpoint_round_trip_and_config_refusal(tmp_path: Path, cfg) -> None:
     if isinstance(cfg, WagConfig):
         sliding = load_predictor(path, beyond_horizon="slide").predictor
         assert sliding.config.beyond_horizon == "slide" and sliding.max_chunk == 3
-    other = {WagConfig: WagConfig(**{**TINY_WAG, "mlp_width": 64}), CJepaConfig: CJepaConfig(**{**TINY_CJEPA, "depth": 2}),
+    other = {WagConfig: WagConfig(**{**TINY_WAG, "mlp_width": 64}),
+             CJepaConfig: CJepaConfig(**{**TINY_CJEPA, "depth": 2}),
              MlpConfig: MlpConfig(**{**TINY_MLP, "width": 64})}[type(cfg)]
     with pytest.raises(ValueError, match="different config") as err:
         load_predictor(path, requested=other)

@@ -30,14 +30,14 @@ _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dr
 # The MLP has no masking and one loss: the masked-state flags do not apply to it.
 _MLP_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip": "frameskip", "mlp_width": "width",
               "mlp_layers": "hidden_layers", "proprio_loss_weight": "proprio_loss_weight"}
-_PREDICTORS: dict[str, tuple[dict[str, str], type]] = {"wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig),
-                                                       "mlp": (_MLP_FLAGS, MlpConfig)}
+_PREDICTORS: dict[str, tuple[dict[str, str], type]] = {
+    "wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig), "mlp": (_MLP_FLAGS, MlpConfig)}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
                 "seed", "lr_schedule", "lr_final")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("train", help="train the latent predictor (WaG, C-JEPA or the MLP baseline) on cached slots",
+    p = subparsers.add_parser("train", help="train the latent predictor (WaG, C-JEPA or the MLP) on cached slots",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True, help="dataset directory (docs/FORMATS.md)")
     p.add_argument("--slots-hash", default="auto", help="slot cache DIR/slots/HASH; auto = the single one there")
