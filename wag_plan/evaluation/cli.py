@@ -100,7 +100,7 @@ def _register_evaluate(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--record-past-success", action="store_true",
                    help="with --record: act on to the budget after success")
 
-    g = p.add_argument_group("runtime", "never changes a result")
+    g = p.add_argument_group("runtime", "not the protocol; float rounding can differ with threads or device")
     g.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     g.add_argument("--workers", type=int, default=RuntimeConfig.workers, metavar="N",
                    help="oracle's simulator processes (default %(default)s)")

@@ -249,7 +249,9 @@ class OracleCostConfig:
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    """How, not what: never changes a result."""
+    """How, not what: none of these changes the protocol. Thread count, device and the episodes
+    planned together change float rounding, and search amplifies it (docs/PROTOCOL.md), so compare
+    runs made with the same settings."""
 
     device: str = "cpu"
     # Candidates per predictor call. None = auto: on CPU one call per problem, its history shared
