@@ -22,7 +22,8 @@ from torch import Tensor
 
 from wag_plan.evaluation.world_model.costs import as_tensor
 from wag_plan.evaluation.episodes import export_bundle
-from wag_plan.evaluation.world_model.latent_model import BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES
+from wag_plan.evaluation.world_model.latent_model import (BUNDLE_FILE, ENCODER_FILE, PREDICTOR_FILES,
+                                                          EncoderPredictorModel)
 from wag_plan.evaluation.protocol import LatentState
 
 _SCALE = 100.0  # px per latent unit
@@ -120,3 +121,30 @@ def encoded_scripted_checkpoint(root: str | Path, train_episodes: int = 2) -> tu
     if main(["encode", "--data", str(data), "--checkpoint", str(checkpoint / ENCODER_FILE), "--device", "cpu"]) != 0:
         raise RuntimeError(f"wag-plan encode failed on {data}")
     return data, checkpoint
+
+
+# Two states (agent x, y, block x, y, angle, vx, vy) whose poses differ by 10 px (agent), 12 px and
+# 0.2 rad (block), and their squared pose error in success units (20 px, pi/9; the angle by its chord).
+POSE_PAIR = (torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 0, 0]]),
+             torch.tensor([[110.0, 120.0, 300.0, 262.0, 0.5, 0, 0]]))
+POSE_PAIR_SQUARED_ERROR = (10 ** 2 + 12 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(0.1)) ** 2
+
+
+def metric_slot_cost(encoder, slots_a: Tensor, slots_b: Tensor, history_len: int = 3) -> float:
+    """The latent cost (slot term only) between two frames' raw slots (1, 4, 128), scaled as
+    EncoderPredictorModel scales it for ``encoder``, under slot statistics with a random mean."""
+    from types import SimpleNamespace
+
+    from wag_plan.evaluation.config import LatentCostConfig
+    from wag_plan.evaluation.world_model.costs import LatentCost
+    from wag_plan.model.normalization import NormStats
+
+    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4, slot_mean=tuple(np.random.default_rng(0).normal(size=512)),
+                      slot_std=0.37)
+    cfg = SimpleNamespace(history_len=history_len, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
+    model = EncoderPredictorModel(encoder, SimpleNamespace(config=cfg), stats, torch.device("cpu"))
+    cost = LatentCost(LatentCostConfig(proprio_weight=0.0), slot_scale=model.slot_cost_scale)
+    zeros = torch.zeros(1, 4)
+    a, b = stats.normalize_slots(slots_a), stats.normalize_slots(slots_b)
+    return float(cost(LatentState(a, zeros), LatentState(b, zeros)))

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from envs.render import PushTRenderer
+from helpers_eval import POSE_PAIR, POSE_PAIR_SQUARED_ERROR, metric_slot_cost
 from wag_plan.cli import main
 from wag_plan.encoders import load_encoder
 from wag_plan.encoders.frames import random_states, write_random_frames
@@ -200,26 +201,17 @@ def test_encode_refuses_a_dataset_of_another_size_before_writing(trained, tmp_pa
 def test_the_latent_cost_reads_pose_slots_as_the_squared_pose_error():
     from types import SimpleNamespace
 
-    from wag_plan.evaluation.config import LatentCostConfig
     from wag_plan.evaluation.world_model.costs import LatentCost
     from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
-    from wag_plan.evaluation.protocol import LatentState
     from wag_plan.model.normalization import NormStats
 
     enc = PoseSlotEncoder()
-    a = torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 0, 0]])
-    b = torch.tensor([[110.0, 120.0, 300.0, 262.0, 0.5, 0, 0]])
-    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
-                      proprio_std=(1.0,) * 4, slot_mean=tuple(np.random.default_rng(0).normal(size=512)),
-                      slot_std=0.37)
-    cfg = SimpleNamespace(history_len=3, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
-    model = EncoderPredictorModel(enc, SimpleNamespace(config=cfg), stats, torch.device("cpu"))
-    sa, sb = (stats.normalize_slots(enc.slots_from_poses(p)) for p in (a, b))
-    cost = LatentCost(LatentCostConfig(proprio_weight=0.0), slot_scale=model.slot_cost_scale)
-    zeros = torch.zeros(1, 4)
-    expected = (10 ** 2 + 12 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(0.1)) ** 2
-    assert float(cost(LatentState(sa, zeros), LatentState(sb, zeros))) == pytest.approx(expected, rel=1e-4)
+    a, b = (enc.slots_from_poses(p) for p in POSE_PAIR)
+    assert metric_slot_cost(enc, a, b) == pytest.approx(POSE_PAIR_SQUARED_ERROR, rel=1e-4)
     # The slot encoders keep the protocol's plain MSE.
+    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
+                      proprio_std=(1.0,) * 4, slot_mean=(0.0,) * 512, slot_std=0.37)
+    cfg = SimpleNamespace(history_len=3, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
     slot_model = EncoderPredictorModel(SimpleNamespace(n_slots=4, slot_dim=128), SimpleNamespace(config=cfg),
                                        stats, torch.device("cpu"))
     assert slot_model.slot_cost_scale == 1.0

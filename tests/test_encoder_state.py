@@ -9,6 +9,7 @@ import torch
 
 from wag_plan.atomic_io import save_torch_atomic
 from wag_plan.encoders import ObjectEncoder, StateEncoder, load_encoder
+from helpers_eval import POSE_PAIR, POSE_PAIR_SQUARED_ERROR, metric_slot_cost
 
 
 def _states(n=5, seed=0):
@@ -71,27 +72,9 @@ def test_slot_distance_is_the_pose_distance_in_success_units():
 
 
 def test_the_latent_cost_on_state_tokens_is_the_squared_pose_error():
-    from types import SimpleNamespace
-
-    from wag_plan.evaluation.config import LatentCostConfig
-    from wag_plan.evaluation.protocol import LatentState
-    from wag_plan.evaluation.world_model.costs import LatentCost
-    from wag_plan.evaluation.world_model.latent_model import EncoderPredictorModel
-    from wag_plan.model.normalization import NormStats
-
     enc = StateEncoder()
-    a = torch.tensor([[100.0, 120.0, 300.0, 250.0, 0.3, 0, 0]])
-    b = torch.tensor([[110.0, 120.0, 300.0, 262.0, 0.5, 0, 0]])
-    stats = NormStats(action_mean=(0.0,) * 10, action_std=(1.0,) * 10, proprio_mean=(0.0,) * 4,
-                      proprio_std=(1.0,) * 4, slot_mean=tuple(np.random.default_rng(0).normal(size=512)),
-                      slot_std=0.37)
-    cfg = SimpleNamespace(history_len=1, frameskip=5, action_dim=10, n_slots=4, slot_dim=128)
-    model = EncoderPredictorModel(enc, SimpleNamespace(config=cfg), stats, torch.device("cpu"))
-    sa, sb = (stats.normalize_slots(enc.encode(state=p)) for p in (a, b))
-    cost = LatentCost(LatentCostConfig(proprio_weight=0.0), slot_scale=model.slot_cost_scale)
-    zeros = torch.zeros(1, 4)
-    expected = (10 ** 2 + 12 ** 2) / 400 + (2 * (9 / math.pi) * math.sin(0.1)) ** 2
-    assert float(cost(LatentState(sa, zeros), LatentState(sb, zeros))) == pytest.approx(expected, rel=1e-4)
+    a, b = (enc.encode(state=p) for p in POSE_PAIR)
+    assert metric_slot_cost(enc, a, b, history_len=1) == pytest.approx(POSE_PAIR_SQUARED_ERROR, rel=1e-4)
 
 
 def test_a_random_fourier_state_encoder_is_refused_naming_the_command(tmp_path):
