@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 # Modules that define the pipeline's commands, in the order `wag-plan --help` lists them.
 PIPELINE_MODULES: tuple[str, ...] = (
-    "wag_plan.data.cli",  # collect, import-zarr, data-stats
+    "wag_plan.data.cli",  # collect, derive, import-zarr, data-stats
     "wag_plan.encoders.cli",  # train-encoder, encoder-report, encode
     "wag_plan.training.command",  # train
     "wag_plan.proposal.training",  # train-proposal

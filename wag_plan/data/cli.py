@@ -1,4 +1,4 @@
-"""Sub-commands ``collect``, ``import-zarr`` and ``data-stats`` (``lab expert-eval``: wag_plan.lab.expert_eval)."""
+"""Sub-commands ``collect``, ``derive``, ``import-zarr`` and ``data-stats`` (``lab expert-eval``: wag_plan.lab.expert_eval)."""
 
 from __future__ import annotations
 
@@ -20,6 +20,22 @@ def _collect(args: argparse.Namespace) -> int:
     steps = sum(s["steps"] for s in meta["splits"].values())
     print(f"collected {cfg.episodes} train + {cfg.val_episodes} val episodes ({steps} steps, "
           f"{cfg.render_size} px) into {args.out} in {time.time() - start:.0f} s")
+    return 0
+
+
+def _derive(args: argparse.Namespace) -> int:
+    from wag_plan.data.derive import DeriveConfig, derive
+    from wag_plan.data.format import PushTDataset
+
+    cfg = DeriveConfig(source=args.source, kind=args.kind, episodes=args.episodes, val_episodes=args.val_episodes,
+                       episode_steps=args.episode_steps, seed=args.seed, chunk_episodes=args.chunk_episodes,
+                       render_size=PushTDataset(args.source).render_size)
+    start = time.time()
+    meta = derive(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
+    assert meta is not None  # only max_chunks (tests) stops early
+    steps = sum(s["steps"] for s in meta["splits"].values())
+    print(f"derived {cfg.episodes} train + {cfg.val_episodes} val {cfg.kind} episodes ({steps} steps) from "
+          f"{args.source} into {args.out} in {time.time() - start:.0f} s")
     return 0
 
 
@@ -64,6 +80,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="finish an interrupted collect in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_collect)
+
+    from wag_plan.data.derive import DERIVE_KINDS, DeriveConfig
+
+    derived = DeriveConfig(source="")
+    p = subparsers.add_parser("derive", help="episodes from a dataset's states with planner-style or noisy actions",
+                              description="Restore exact snapshots of a dataset's episodes and run planner-style "
+                                          "action blocks or noisy replays from them, physics only "
+                                          "(wag_plan/data/derive.py); train episodes start from the source's train "
+                                          "split, val from its val split. Pixels are rendered on read. Train on "
+                                          "them with `wag-plan train --extra-data OUT` after `wag-plan encode`.")
+    p.add_argument("--source", required=True, help="dataset directory whose states the episodes start from")
+    p.add_argument("--out", required=True, help="dataset directory to create")
+    p.add_argument("--kind", choices=DERIVE_KINDS, default=derived.kind,
+                   help="planner: the source's first 15 steps, then CEM-style blocks; replay: the source's "
+                        f"actions with noise (default {derived.kind})")
+    for name in ("episodes", "val_episodes", "episode_steps", "seed", "chunk_episodes"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(derived, name),
+                       help=f"default {getattr(derived, name)}")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (the data does not depend on it)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted derive in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_derive)
 
     p = subparsers.add_parser("import-zarr", help="import a Diffusion Policy / LeRobot PushT zarr",
                               description="Re-simulate a PushT zarr's episodes in our world into our format.")

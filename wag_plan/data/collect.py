@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import wag_plan
 from envs import ENV_ID, REFERENCE_EXACT, PushTEnv
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance
 from wag_plan.atomic_io import save_npz_atomic, write_json_atomic
-from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, write_meta, write_split
+from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, PIXELS_RENDERED, write_meta, write_split
 from wag_plan.expert import COLLECT_EXPERT, ExpertConfig, PushExpert, random_target_pose
 
 SPLIT_STREAMS = {"train": 0, "val": 1}  # SeedSequence stream per split (2 is expert-eval's)
@@ -59,32 +60,42 @@ class CollectConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
-def empty_rows(n: int, render_size: int) -> dict[str, np.ndarray]:
-    """Uninitialised per-row arrays of one episode, named and typed as in docs/FORMATS.md."""
-    return {
-        "pixels": np.empty((n, render_size, render_size, 3), np.uint8),
+def empty_rows(n: int, render_size: int, pixels: bool = True, target_pose: bool = True) -> dict[str, np.ndarray]:
+    """Uninitialised per-row arrays of one episode, named and typed as in docs/FORMATS.md.
+
+    ``pixels`` False: no frames (a dataset whose pixels are rendered on read); ``target_pose``
+    False: no expert target (derived episodes have none).
+    """
+    rows = {
         "state": np.empty((n, 7), np.float32), "proprio": np.empty((n, 4), np.float32),
         "action_rel": np.empty((n, 2), np.float32), "action_abs": np.empty((n, 2), np.float32),
         "sim_state": np.empty((n, 10), np.float64), "contacts": np.empty(n, np.int16),
-        "target_pose": np.empty((n, 3), np.float32),
     }
+    if pixels:
+        rows["pixels"] = np.empty((n, render_size, render_size, 3), np.uint8)
+    if target_pose:
+        rows["target_pose"] = np.empty((n, 3), np.float32)
+    return rows
 
 
 def record_frame(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndarray, sim: np.ndarray,
-                 target: np.ndarray) -> None:
-    """Fill row ``t``'s frame columns: pixels, state, proprio, sim_state and the target pose.
+                 target: np.ndarray | None) -> None:
+    """Fill row ``t``'s frame columns: pixels, state, proprio, sim_state and the target pose
+    (the first and the last only where ``rows`` has them).
 
     obs: (7,) state observation; sim: (10,) ``env.get_state()``; target: (3,) block pose.
     """
-    rows["pixels"][t] = env.render_state(sim)
+    if "pixels" in rows:
+        rows["pixels"][t] = env.render_state(sim)
     rows["state"][t] = obs
     rows["proprio"][t] = obs[[0, 1, 5, 6]]
     rows["sim_state"][t] = sim
-    rows["target_pose"][t] = target
+    if "target_pose" in rows:
+        rows["target_pose"][t] = target
 
 
 def record_step(rows: dict[str, np.ndarray], t: int, env: PushTEnv, obs: np.ndarray, sim: np.ndarray,
-                action: np.ndarray, target: np.ndarray) -> np.ndarray:
+                action: np.ndarray, target: np.ndarray | None) -> np.ndarray:
     """Fill row ``t`` (the frame before the action, the action, the target pose), take the
     absolute-mode step, record its contacts; returns the next observation.
 
@@ -139,10 +150,10 @@ def _chunk_path(partial: Path, split: str, first: int) -> Path:
     return partial / f"{split}_{first:06d}.npz"
 
 
-def _run_chunk(job: tuple[CollectConfig, str, int, int, str]) -> int:
-    """Collect one chunk and save it atomically; returns its step count."""
-    cfg, split, first, count, partial = job
-    episodes = [run_episode(cfg, split, first + i) for i in range(count)]
+def _run_chunk(job: tuple[Any, Callable[[Any, str, int], dict[str, np.ndarray]], str, int, int, str]) -> int:
+    """Make one chunk of episodes and save it atomically; returns its step count."""
+    cfg, make_episode, split, first, count, partial = job
+    episodes = [make_episode(cfg, split, first + i) for i in range(count)]
     arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
     save_npz_atomic(_chunk_path(Path(partial), split, first), arrays)
     return count * cfg.episode_steps
@@ -191,12 +202,29 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
 
     ``resume``: continue the interrupted collect in ``out`` (its settings must match ``cfg``).
     """
+    policy = {"name": "push_expert", "config": cfg.to_json()["expert"], "goal_zone_prob": cfg.goal_zone_prob}
+    return write_chunked(cfg, run_episode, out, policy, workers=workers, resume=resume, progress=progress,
+                         max_chunks=max_chunks)
+
+
+def write_chunked(cfg: Any, make_episode: Callable[[Any, str, int], dict[str, np.ndarray]],
+                  out: str | os.PathLike, policy: dict[str, Any], *, workers: int = 1, resume: bool = False,
+                  progress: bool = True, max_chunks: int | None = None, rendered_pixels: bool = False,
+                  desc: str = "collect", settings_extra: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """Make a dataset of ``make_episode(cfg, split, index)`` episodes in resumable chunks.
+
+    cfg: a frozen config with ``episodes``, ``val_episodes``, ``episode_steps``, ``chunk_episodes``,
+    ``render_size``, ``seed`` and ``to_json()``; ``make_episode`` a module-level function (workers
+    are spawned processes) returning (episode_steps, ...) rows. ``settings_extra``: more that a
+    resume must share (e.g. the source dataset's fingerprint). Returns the meta, or None when
+    stopped after ``max_chunks`` chunks.
+    """
     out = Path(out)
     partial = out / PARTIAL_DIR
     # What a resumed collect must share with the interrupted one: its settings, and the code and
     # physics that made its chunks (pymunk releases drift; see envs).
     config = cfg.to_json()
-    settings = {**config, "made_by": _made_by()}
+    settings = {**config, "made_by": _made_by(), **(settings_extra or {})}
     if (out / "meta.json").exists():
         meta = json.loads((out / "meta.json").read_text())
         if resume and partial.exists() and meta.get("collect") == config:
@@ -218,17 +246,17 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
     todo = [c for c in chunks if not _chunk_path(partial, c[0], c[1]).exists()]
     if max_chunks is not None:
         todo = todo[:max_chunks]
-    jobs = [(cfg, split, first, count, str(partial)) for split, first, count in todo]
+    jobs = [(cfg, make_episode, split, first, count, str(partial)) for split, first, count in todo]
     start = time.time()
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=sum(c[2] for c in todo), unit="ep", desc="collect")
+        bar = tqdm(total=sum(c[2] for c in todo), unit="ep", desc=desc)
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             _run_chunk(job)
             if bar is not None:
-                bar.update(job[3])
+                bar.update(job[4])
     else:
         # spawn: workers import only numpy/pymunk, whatever the parent has loaded (torch threads, fork safety).
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
@@ -245,11 +273,12 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
             continue
         split_chunks = [c for c in chunks if c[0] == split]
         write_split(out / split, _iter_episodes(partial, split_chunks, cfg.episode_steps),
-                    total * cfg.episode_steps, cfg.render_size)
+                    total * cfg.episode_steps, cfg.render_size, rendered_pixels=rendered_pixels)
         splits[split] = {"episodes": total, "steps": total * cfg.episode_steps}
-    policy = {"name": "push_expert", "config": settings["expert"], "goal_zone_prob": cfg.goal_zone_prob}
-    meta = build_meta(cfg.render_size, policy, cfg.seed, splits, out,
-                      extra={"collect": config, "collect_wall_s": round(time.time() - start, 1)})
+    extra = {"collect": config, "collect_wall_s": round(time.time() - start, 1), **(settings_extra or {})}
+    if rendered_pixels:
+        extra["pixels"] = PIXELS_RENDERED
+    meta = build_meta(cfg.render_size, policy, cfg.seed, splits, out, extra=extra)
     write_meta(out, meta)
     shutil.rmtree(partial)
     return meta

@@ -17,9 +17,11 @@ from typing import Any
 import numpy as np
 
 from wag_plan.atomic_io import save_npy_atomic, write_json_atomic
+from wag_plan.data.rendered import RenderedPixels
 
 FORMAT_VERSION = 1
 PARTIAL_DIR = ".partial"
+PIXELS_RENDERED = "rendered"  # meta.json "pixels": frames drawn from sim_state on read, no pixels.npy
 
 
 @dataclass(frozen=True)
@@ -49,13 +51,14 @@ ROW_ARRAY_NAMES = tuple(spec.name for spec in ROW_ARRAYS)
 
 
 def write_split(folder: str | os.PathLike, episodes: Iterable[dict[str, np.ndarray]], n_steps: int,
-                render_size: int) -> None:
+                render_size: int, rendered_pixels: bool = False) -> None:
     """Write one split from its episodes, in order, without holding them all in memory.
 
     episodes: dicts of per-row arrays (T_e, ...) named as in ``ROW_ARRAYS``; the
-    optional ones are written only when the first episode has them. Each array
-    is filled in a temporary file and renamed when complete; ``episode_ends.npy``
-    goes last.
+    optional ones are written only when the first episode has them. ``rendered_pixels``:
+    write no ``pixels.npy`` (the dataset's meta.json says ``"pixels": "rendered"``, and
+    readers draw the frames from ``sim_state``). Each array is filled in a temporary file
+    and renamed when complete; ``episode_ends.npy`` goes last.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -66,6 +69,8 @@ def write_split(folder: str | os.PathLike, episodes: Iterable[dict[str, np.ndarr
         length = len(episode["state"])
         if not outputs:
             for spec in ROW_ARRAYS:
+                if rendered_pixels and spec.name == "pixels":
+                    continue
                 if spec.name not in episode:
                     if spec.required:
                         raise ValueError(f"episode lacks the required array {spec.name!r}")
@@ -108,10 +113,12 @@ class Split:
 
     ``arrays[name]``: (N, ...) read-only memmaps; also reachable as attributes
     (``split.pixels``). Optional arrays that are absent read as ``None``.
-    ``episode_ends``: (E,) int64 cumulative exclusive ends.
+    ``episode_ends``: (E,) int64 cumulative exclusive ends. ``rendered_pixels``: the split
+    stores no ``pixels.npy``; ``pixels`` is a :class:`RenderedPixels` drawn from ``sim_state``.
     """
 
-    def __init__(self, folder: Path, n_steps: int | None, render_size: int) -> None:
+    def __init__(self, folder: Path, n_steps: int | None, render_size: int, rendered_pixels: bool = False,
+                 with_target: bool = True) -> None:
         self.folder = folder
         ends_path = folder / "episode_ends.npy"
         self.episode_ends = np.asarray(_load_array(ends_path), dtype=np.int64)
@@ -125,6 +132,11 @@ class Split:
         self.arrays: dict[str, np.ndarray] = {}
         for spec in ROW_ARRAYS:
             path = folder / f"{spec.name}.npy"
+            if spec.name == "pixels" and rendered_pixels:
+                if path.exists():
+                    raise ValueError(f"{path} exists, but meta.json says this dataset's pixels are rendered from "
+                                     "sim_state; the dataset is inconsistent, re-collect it")
+                continue
             if not spec.required and not path.exists():
                 continue
             array = _load_array(path)
@@ -133,6 +145,8 @@ class Split:
                 raise ValueError(f"{path}: shape mismatch: {array.shape} {array.dtype}, expected {expected} "
                                  f"{spec.dtype}; re-collect the dataset")
             self.arrays[spec.name] = array
+        if rendered_pixels:
+            self.arrays["pixels"] = RenderedPixels(self.arrays["sim_state"], render_size, with_target)
 
     def __getattr__(self, name: str) -> np.ndarray | None:
         if name in ROW_ARRAY_NAMES:
@@ -195,6 +209,14 @@ class PushTDataset:
         return self.meta["stats"]
 
     @property
+    def rendered_pixels(self) -> bool:
+        """True when the frames are drawn from ``sim_state`` on read (no ``pixels.npy``)."""
+        mode = self.meta.get("pixels", "stored")
+        if mode not in ("stored", PIXELS_RENDERED):
+            raise ValueError(f"{self.root}/meta.json: unknown pixels mode {mode!r} (stored or {PIXELS_RENDERED})")
+        return mode == PIXELS_RENDERED
+
+    @property
     def split_names(self) -> list[str]:
         return list(self.meta.get("splits", {}))
 
@@ -203,7 +225,9 @@ class PushTDataset:
             splits = self.meta.get("splits", {})
             if name not in splits:
                 raise KeyError(f"{self.root} has no split {name!r} (it has {sorted(splits)})")
-            self._splits[name] = Split(self.root / name, splits[name].get("steps"), self.render_size)
+            self._splits[name] = Split(self.root / name, splits[name].get("steps"), self.render_size,
+                                       rendered_pixels=self.rendered_pixels,
+                                       with_target=bool(self.meta.get("env", {}).get("with_target", True)))
         return self._splits[name]
 
 

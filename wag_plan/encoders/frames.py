@@ -9,6 +9,7 @@ dataset exists and for tests.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -16,6 +17,8 @@ import numpy as np
 
 from envs.render import PushTRenderer
 from wag_plan.atomic_io import save_npy_atomic, write_json_atomic
+from wag_plan.data.format import PIXELS_RENDERED
+from wag_plan.data.rendered import RenderedPixels
 
 STATE_DIM = 7
 
@@ -26,17 +29,32 @@ def evenly_spaced_rows(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, num=min(n, k)).round().astype(np.int64))
 
 
+def _rendered_settings(data_dir: Path) -> tuple[int, bool] | None:
+    """(render_size, with_target) when ``data_dir``'s meta.json says its pixels are rendered on read."""
+    meta_path = data_dir / "meta.json"
+    if not meta_path.is_file():
+        return None
+    meta = json.loads(meta_path.read_text())
+    if meta.get("pixels", "stored") != PIXELS_RENDERED:
+        return None
+    return int(meta["render_size"]), bool(meta.get("env", {}).get("with_target", True))
+
+
 class FrameSplit:
     """One split of a dataset: mmapped pixels (N, H, W, 3) uint8 and states (N, 7) float32."""
 
     def __init__(self, data_dir: str | Path, split: str) -> None:
         root = Path(data_dir) / split
         px, st = root / "pixels.npy", root / "state.npy"
-        for p in (px, st):
+        rendered = _rendered_settings(Path(data_dir))
+        for p in (st,) if rendered else (px, st):
             if not p.is_file():
                 raise FileNotFoundError(f"{p} not found: is {data_dir} a dataset folder (docs/FORMATS.md)?")
-        self.pixels = np.load(px, mmap_mode="r")
         self.state = np.load(st, mmap_mode="r")
+        if rendered:  # frames drawn from the stored snapshots on read (docs/FORMATS.md)
+            self.pixels = RenderedPixels(np.load(root / "sim_state.npy", mmap_mode="r"), *rendered)
+        else:
+            self.pixels = np.load(px, mmap_mode="r")
         if self.pixels.ndim != 4 or self.pixels.shape[-1] != 3 or self.pixels.dtype != np.uint8:
             raise ValueError(f"{px}: expected (N, H, W, 3) uint8, got {self.pixels.shape} {self.pixels.dtype}")
         if len(self.state) != len(self.pixels) or self.state.shape[1] < 5:

@@ -82,7 +82,9 @@ def _encode_split(encoder: ObjectEncoder, split: FrameSplit, target: Path, batch
     last_ckpt = done
     for start in range(done, n, batch_size):
         stop = min(n, start + batch_size)
-        slots = encoder.encode(pixels=np.asarray(split.pixels[start:stop]),
+        # An encoder of poses (reads_pixels False) is not made to draw frames it ignores.
+        pixels = np.asarray(split.pixels[start:stop]) if getattr(encoder, "reads_pixels", True) else None
+        slots = encoder.encode(pixels=pixels,
                                state=np.asarray(split.state[start:stop], dtype=np.float32))
         arr[start:stop] = slots.float().cpu().numpy().astype(np.float16)
         bar.update(stop - start)
@@ -172,7 +174,7 @@ def load_slot_cache(data_dir: str | Path, encoder_hash: str) -> dict[str, np.nda
     out = {}
     for split in SPLITS:
         arr = np.load(root / split / "slots.npy", mmap_mode="r")
-        n_frames = len(np.load(data_dir / split / "pixels.npy", mmap_mode="r"))
+        n_frames = len(np.load(data_dir / split / "state.npy", mmap_mode="r"))
         expect = (n_frames, meta["n_slots"], meta["slot_dim"])
         if arr.shape != expect or arr.dtype != np.float16:
             raise StaleSlotCacheError(f"{root / split / 'slots.npy'} is {arr.shape} {arr.dtype}, "

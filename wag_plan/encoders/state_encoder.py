@@ -58,6 +58,7 @@ class StateEncoder(torch.nn.Module):
     # Squared slot distance = pose distance in success units (module doc): the latent cost reads
     # the slot term in that metric (EncoderPredictorModel.slot_cost_scale).
     metric_slots = True
+    reads_pixels = False
 
     def __init__(self, config: StateEncoderConfig = StateEncoderConfig()) -> None:
         super().__init__()
