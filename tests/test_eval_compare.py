@@ -8,6 +8,7 @@ import pytest
 
 from wag_plan.cli import main
 from wag_plan.evaluation.report.compare import compare, sign_test_p_value
+from wag_plan.evaluation.report.summary import DIFFICULTY_BINS, by_difficulty, difficulty_bin, format_difficulty
 
 
 def _results(path: Path, successes: list[bool], start_x: float = 100.0) -> Path:
@@ -45,3 +46,45 @@ def test_compare_refuses_other_episodes_and_other_files(tmp_path: Path, capsys) 
     assert main(["compare", str(a), str(tmp_path / "x.json")]) == 2
     assert "not a `wag-plan evaluate` results file" in capsys.readouterr().err
     assert main(["compare", str(a), str(tmp_path / "missing")]) == 2
+
+
+def _record(block_move_px: float, success: bool) -> dict:
+    start = [100.0, 100.0, 250.0, 250.0, 0.3]
+    goal = [400.0, 400.0, 250.0 + 0.6 * block_move_px, 250.0 - 0.8 * block_move_px, 2.0]  # agent far: ignored
+    return {"seed": 0, "index": 0, "start_row": 0, "goal_row": 25, "start_state": start, "goal_state": goal,
+            "success": success}
+
+
+def test_goal_difficulty_bins_partition_the_episodes_at_fixed_edges() -> None:
+    assert [difficulty_bin(d) for d in (0.0, 19.99, 20.0, 60.0, 60.01, 300.0)] == \
+        [DIFFICULTY_BINS[0], DIFFICULTY_BINS[0], DIFFICULTY_BINS[1], DIFFICULTY_BINS[1], DIFFICULTY_BINS[2],
+         DIFFICULTY_BINS[2]]
+    rng = __import__("numpy").random.default_rng(0)
+    records = [_record(float(d), bool(ok)) for d, ok in zip(rng.uniform(0, 150, 40), rng.random(40) < 0.5)]
+    split = by_difficulty(records)
+    assert list(split) == list(DIFFICULTY_BINS)
+    assert sum(c["episodes"] for c in split.values()) == 40
+    assert sum(c["successes"] for c in split.values()) == sum(r["success"] for r in records)
+    assert split == by_difficulty(list(reversed(records)))  # order does not matter
+    moved = [math.hypot(r["goal_state"][2] - r["start_state"][2], r["goal_state"][3] - r["start_state"][3])
+             for r in records]
+    assert split[DIFFICULTY_BINS[0]]["episodes"] == sum(d < 20 for d in moved)
+    assert split[DIFFICULTY_BINS[2]]["episodes"] == sum(d > 60 for d in moved)
+    empty = by_difficulty([_record(100.0, True)])
+    assert empty[DIFFICULTY_BINS[0]] == {"episodes": 0, "successes": 0, "success_rate": None}
+    assert "block > 60 px 1/1 (100%)" in format_difficulty(empty)
+
+
+def test_compare_splits_the_paired_counts_by_goal_difficulty(tmp_path: Path, capsys) -> None:
+    def write(path: Path, successes: list[bool]) -> Path:
+        records = [{**_record(move, ok), "index": i} for i, (move, ok) in enumerate(zip((5.0, 30.0, 90.0, 95.0), successes))]
+        path.mkdir()
+        (path / "results.json").write_text(json.dumps({"kind": "wag_plan_evaluation", "records": records}))
+        return path
+
+    a, b = write(tmp_path / "a", [True, True, False, True]), write(tmp_path / "b", [True, False, True, True])
+    c = compare(a, b)
+    assert c.by_difficulty == {DIFFICULTY_BINS[0]: (1, 1, 1), DIFFICULTY_BINS[1]: (1, 1, 0),
+                               DIFFICULTY_BINS[2]: (2, 1, 2)}
+    assert main(["compare", str(a), str(b)]) == 0
+    assert "block > 60 px 1 / 2 of 2" in capsys.readouterr().out

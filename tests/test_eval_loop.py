@@ -294,6 +294,8 @@ def test_executed_actions_are_clipped_counted_and_given_to_the_next_plan(bundle,
     saved = __import__("json").loads(store.save_results(summary).read_text())
     assert saved["actions_outside_space"] == 100 and saved["seeds"][0]["actions_outside_space"] == 100
     assert "outside the action space Box(-1, 1) (clipped by the env): 100" in format_table(summary)
+    assert sum(c["episodes"] for c in saved["by_difficulty"].values()) == 4
+    assert "by goal difficulty: block < 20 px" in format_table(summary)
 
 
 def test_simulated_rollouts_clip_as_the_env_does(easy_episodes):

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from wag_plan.evaluation.report.summary import DIFFICULTY_BINS, block_goal_distance, difficulty_bin
+
 # Fields that identify an episode: the same seed, index and rows, and the same start state (two
 # bundles of the same shape draw the same rows, from other trajectories).
 _EPISODE_KEY = ("seed", "index", "start_row", "goal_row")
@@ -30,6 +32,8 @@ class PairedComparison:
     only_a: int     # episodes A solved and B did not
     only_b: int
     p_value: float  # exact two-sided sign test on only_a vs only_b
+    # DIFFICULTY_BINS name -> (episodes, successes_a, successes_b); empty when the records hold no goal poses.
+    by_difficulty: dict[str, tuple[int, int, int]]
 
 
 def sign_test_p_value(only_a: int, only_b: int) -> float:
@@ -41,7 +45,7 @@ def sign_test_p_value(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-def _records(path: Path) -> dict[tuple[Any, ...], bool]:
+def _records(path: Path) -> dict[tuple[Any, ...], dict[str, Any]]:
     file = path / "results.json" if path.is_dir() else path
     if not file.is_file():
         raise FileNotFoundError(f"{file} not found: give a results.json of `wag-plan evaluate` or its --out folder")
@@ -49,24 +53,34 @@ def _records(path: Path) -> dict[tuple[Any, ...], bool]:
     records = results.get("records")
     if results.get("kind") != "wag_plan_evaluation" or not isinstance(records, list):
         raise ValueError(f"{file} is not a `wag-plan evaluate` results file with per-episode records")
-    return {(*(r[k] for k in _EPISODE_KEY), *r["start_state"]): bool(r["success"]) for r in records}
+    return {(*(r[k] for k in _EPISODE_KEY), *r["start_state"]): r for r in records}
 
 
 def compare(a: Path, b: Path) -> PairedComparison:
     """Pair the episodes of results ``a`` and ``b``; refuse unless they hold the same episodes."""
-    ra, rb = _records(a), _records(b)
-    if set(ra) != set(rb):
-        raise ValueError(f"{a} and {b} hold different episodes ({len(set(ra) ^ set(rb))} not in both): a paired "
-                         "comparison needs the same seeds, --episodes and episodes file")
+    records_a, records_b = _records(a), _records(b)
+    if set(records_a) != set(records_b):
+        raise ValueError(f"{a} and {b} hold different episodes ({len(set(records_a) ^ set(records_b))} not in "
+                         "both): a paired comparison needs the same seeds, --episodes and episodes file")
+    ra = {k: bool(r["success"]) for k, r in records_a.items()}
+    rb = {k: bool(records_b[k]["success"]) for k in ra}
     only_a = sum(ra[k] and not rb[k] for k in ra)
     only_b = sum(rb[k] and not ra[k] for k in ra)
+    split: dict[str, tuple[int, int, int]] = {}
+    if all("goal_state" in r for r in records_a.values()):
+        bins = {k: difficulty_bin(block_goal_distance(r)) for k, r in records_a.items()}
+        split = {name: (sum(bins[k] == name for k in ra), sum(ra[k] for k in ra if bins[k] == name),
+                        sum(rb[k] for k in ra if bins[k] == name)) for name in DIFFICULTY_BINS}
     return PairedComparison(len(ra), sum(ra.values()), sum(rb.values()), only_a, only_b,
-                            sign_test_p_value(only_a, only_b))
+                            sign_test_p_value(only_a, only_b), split)
 
 
 def _run(args: argparse.Namespace) -> int:
     c = compare(args.a, args.b)
     print(f"A {args.a}: {c.successes_a} of {c.episodes} solved\nB {args.b}: {c.successes_b} of {c.episodes} solved")
+    if c.by_difficulty:
+        print("by goal difficulty (A / B of n): " + ", ".join(
+            f"{name} {sa} / {sb} of {n}" for name, (n, sa, sb) in c.by_difficulty.items()))
     print(f"summary: A alone solved {c.only_a}, B alone {c.only_b} of {c.episodes} paired episodes; exact sign "
           f"test p = {c.p_value:.3f} (two-sided)")
     return 0

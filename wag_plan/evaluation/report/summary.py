@@ -22,6 +22,10 @@ FAILURE_CLASSES: tuple[str, ...] = ("success", "block never moved", "block place
 # The block "moved" once its pose differs from the start by more than this (px / rad): sub-pixel
 # drift from contact solver noise is not a push.
 _MOVED_PX, _MOVED_RAD = 1.0, 0.02
+# Goal difficulty: how far the block's goal position lies from its start (px), in fixed bins so that
+# rates stay comparable across datasets and runs (the predictor issue's thresholds).
+DIFFICULTY_EDGES_PX: tuple[float, float] = (20.0, 60.0)
+DIFFICULTY_BINS: tuple[str, ...] = ("block < 20 px", "block 20-60 px", "block > 60 px")
 
 
 def failure_class(states: np.ndarray, goal: np.ndarray, success: bool) -> str:
@@ -45,6 +49,30 @@ def failure_class(states: np.ndarray, goal: np.ndarray, success: bool) -> str:
     if block_ok:
         return FAILURE_CLASSES[2]
     return FAILURE_CLASSES[3] if agent_ok else FAILURE_CLASSES[5]
+
+
+def block_goal_distance(record: dict[str, Any]) -> float:
+    """How far the block's goal position lies from its start position (px), from a record's poses."""
+    start, goal = record["start_state"], record["goal_state"]
+    return float(math.hypot(goal[2] - start[2], goal[3] - start[3]))
+
+
+def difficulty_bin(distance_px: float) -> str:
+    """The DIFFICULTY_BINS name of a block start-to-goal distance: [0, 20), [20, 60], (60, inf)."""
+    low, high = DIFFICULTY_EDGES_PX
+    return DIFFICULTY_BINS[0] if distance_px < low else DIFFICULTY_BINS[1] if distance_px <= high else DIFFICULTY_BINS[2]
+
+
+def by_difficulty(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Episodes, successes and success rate per DIFFICULTY_BINS bin; the bins partition ``records``."""
+    out = {name: {"episodes": 0, "successes": 0} for name in DIFFICULTY_BINS}
+    for r in records:
+        cell = out[difficulty_bin(block_goal_distance(r))]
+        cell["episodes"] += 1
+        cell["successes"] += int(bool(r["success"]))
+    for cell in out.values():
+        cell["success_rate"] = cell["successes"] / cell["episodes"] if cell["episodes"] else None
+    return out
 
 
 def episode_records(outcome: SeedOutcome) -> list[dict[str, Any]]:
@@ -122,6 +150,9 @@ def overall_summary(seeds: Sequence[dict[str, Any]], header: dict[str, Any], wal
         "wall_time_s": float(wall_time_s),
         "seeds_wall_time_s": float(sum(s["wall_time_s"] for s in seeds)),
         "outcomes": {name: sum(r.get("outcome") == name for r in records) for name in FAILURE_CLASSES},
+        # Records of hand-made or very old results may lack the poses: no split rather than a partial one.
+        "by_difficulty": by_difficulty(records) if all("goal_state" in r and "start_state" in r for r in records)
+        else None,
         "actions_outside_space": int(sum(outside)) if seeds and None not in outside else None,
         "seeds": [{k: s[k] for k in ("seed", "episodes", "successes", "success_rate", "trivial",
                                      "plan_seconds", "episode_plans", "wall_time_s", "device",
@@ -153,12 +184,20 @@ def format_table(summary: dict[str, Any]) -> str:
         + (f"; MIXED: seeds ran on {', '.join(summary['timing_devices'])} (per-seed s/plan above)"
            if len(summary.get("timing_devices", [])) > 1 else ""),
         "outcomes: " + ", ".join(f"{name} {count}" for name, count in summary.get("outcomes", {}).items()),
+        "by goal difficulty: " + (format_difficulty(summary["by_difficulty"]) if summary.get("by_difficulty")
+                                  else "n/a (records without start and goal poses)"),
         f"executed actions outside the action space Box(-1, 1) (clipped by the env): "
         f"{_fmt_count(summary.get('actions_outside_space'))}",
         f"total wall time: {summary['wall_time_s']:.1f} s",
         one_line(summary),
     ]
     return "\n".join(lines)
+
+
+def format_difficulty(split: dict[str, dict[str, Any]]) -> str:
+    """``block < 20 px 5/6 (83%), ...``: successes per goal-difficulty bin."""
+    return ", ".join(f"{name} {c['successes']}/{c['episodes']}"
+                     + (f" ({100 * c['success_rate']:.0f}%)" if c["episodes"] else "") for name, c in split.items())
 
 
 def _fmt(x: float | None, nd: int) -> str:
