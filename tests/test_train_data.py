@@ -173,3 +173,17 @@ def test_a_resume_refuses_a_last_pt_made_with_other_normalisation() -> None:
         check_resumable_checkpoint(Path("last.pt"), checkpoint, "abc", moved)
     with pytest.raises(ValueError, match="slot cache"):
         check_resumable_checkpoint(Path("last.pt"), checkpoint, "xyz", stats)
+
+
+def test_max_episodes_takes_the_first_episodes_windows(tmp_path: Path) -> None:
+    root = make_fake_dataset(tmp_path / "data", train_episodes=4, val_episodes=1, length=40)
+    stats = NormStats.from_dataset_meta(json.loads((root / "meta.json").read_text()), 5)
+    cache = open_slot_cache(root, FAKE_HASH, 4, 128)
+    full = SplitWindows(root, "train", cache["train"], n_frames=6, frameskip=5, stats=stats)
+    prefix = SplitWindows(root, "train", cache["train"], n_frames=6, frameskip=5, stats=stats, max_episodes=3)
+    assert len(full) == 4 * 15 and len(prefix) == 3 * 15
+    np.testing.assert_array_equal(prefix.starts, full.starts[:45])  # the same windows, in order
+    assert frame_rows(prefix.starts, 6, 5).max() < 3 * 40  # no row of episode 4
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match=f"--max-episodes {bad}: the train split .* holds 4 episodes"):
+            SplitWindows(root, "train", cache["train"], n_frames=6, frameskip=5, stats=stats, max_episodes=bad)

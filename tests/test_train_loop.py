@@ -202,3 +202,13 @@ def test_log_has_the_rollout_column(data_dir: Path, tmp_path: Path) -> None:
     train(_options(data_dir, tmp_path / "run", epochs=1))
     row = next(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert float(row["val_rollout"]) > 0
+
+
+def test_max_episodes_is_logged_and_a_resume_must_keep_it(data_dir: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "prefix"
+    args = ["train", "--data", str(data_dir), "--out", str(out), "--batch-size", "32", *TINY_FLAGS]
+    assert main([*args, "--epochs", "1", "--max-episodes", "3"]) == 0
+    assert json.loads((out / "log.json").read_text())["data"]["max_episodes"] == 3
+    assert main([*args, "--epochs", "2", "--max-episodes", "2", "--resume"]) == 2
+    assert "'max_episodes': (3, 2)" in capsys.readouterr().err

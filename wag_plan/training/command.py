@@ -64,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "still chosen on --data's val split")
     p.add_argument("--extra-repeat", type=int, default=1,
                    help="each --extra-data window appears this many times per epoch (default %(default)s)")
+    p.add_argument("--max-episodes", type=int, default=None, metavar="N",
+                   help="train on the first N episodes of --data's train split only, for data-volume curves "
+                        "(validation and normalisation statistics still use the whole dataset)")
     p.add_argument("--config-from", type=Path, default=None, metavar="PRED.pt",
                    help="start from this predictor checkpoint's model config instead of the defaults (model "
                         "flags given as well override it), e.g. to fine-tune it with --init-from without "
@@ -164,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
     options = TrainOptions(data_dir=args.data, out_dir=args.out or Path("runs") / args.predictor, model=model_cfg,
                            train=train_config_from_args(args), slots_hash=args.slots_hash, device=args.device,
                            resume=args.resume, max_minutes=args.max_minutes, progress=not args.no_progress,
-                           extra_data=tuple(args.extra_data), extra_repeat=args.extra_repeat, init_from=args.init_from)
+                           extra_data=tuple(args.extra_data), extra_repeat=args.extra_repeat, init_from=args.init_from,
+                           max_episodes=args.max_episodes)
     summary = train(options)
     if summary.main_process and summary.history:
         last = summary.history[-1]

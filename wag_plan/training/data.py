@@ -105,11 +105,12 @@ class SplitWindows:
 
     slots: the split's (N, n_slots, dim) memory-mapped slots. A window is
     n_frames = T_h + T_p frames at ``frameskip``; slots, proprio and action
-    blocks come normalised with ``stats``.
+    blocks come normalised with ``stats``. ``max_episodes``: only the windows of
+    the split's first episodes (a prefix, for data-volume curves).
     """
 
     def __init__(self, data_dir: Path, split: str, slots: np.ndarray, n_frames: int, frameskip: int,
-                 stats: NormStats) -> None:
+                 stats: NormStats, max_episodes: int | None = None) -> None:
         # open_split validates every per-step array against episode_ends and meta.json.
         rows = open_split(data_dir, split)
         if slots.shape[0] != rows.n_steps:
@@ -123,6 +124,13 @@ class SplitWindows:
         self.frameskip = frameskip
         self.stats = stats
         self.starts = window_starts(rows.episode_ends, n_frames, frameskip)
+        if max_episodes is not None:
+            n_episodes = len(rows.episode_ends)
+            if not 1 <= max_episodes <= n_episodes:
+                raise ValueError(f"--max-episodes {max_episodes}: the {split} split of {data_dir} holds "
+                                 f"{n_episodes} episodes; give 1 .. {n_episodes}")
+            # Windows never cross an episode's end, so a start before the prefix's end lies inside it.
+            self.starts = self.starts[self.starts < int(rows.episode_ends[max_episodes - 1])]
 
     def __len__(self) -> int:
         return len(self.starts)

@@ -68,12 +68,16 @@ class TrainOptions:
     extra_repeat: int = 1
     # Start from these predictor weights (fine-tuning) instead of a fresh initialisation.
     init_from: Path | None = None
+    # Train on the first ``max_episodes`` episodes of --data's train split only (data-volume curves);
+    # validation and the normalisation statistics still come from the whole dataset.
+    max_episodes: int | None = None
 
     def sources(self) -> dict[str, Any]:
         """What a resumed run must share with the one it continues, beyond the configs."""
         return {"extra_data": [str(path) for path in self.extra_data] or None,
                 "extra_repeat": self.extra_repeat if self.extra_data else None,
-                "init_from": None if self.init_from is None else str(self.init_from)}
+                "init_from": None if self.init_from is None else str(self.init_from),
+                "max_episodes": self.max_episodes}
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,7 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
     sources = dict(checkpoint["training"].get("sources", replace(options, extra_data=(), init_from=None).sources()))
+    sources.setdefault("max_episodes", None)  # runs saved before --max-episodes
     if isinstance(sources["extra_data"], str):  # runs saved when --extra-data took one directory
         sources["extra_data"] = [sources["extra_data"]]
     check_config_matches(path, sources, options.sources())
@@ -259,7 +264,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     slots = open_slot_cache(options.data_dir, encoder_hash, model_cfg.n_slots, model_cfg.slot_dim)
     stats = NormStats.from_dataset_meta(meta, model_cfg.frameskip).with_slot_statistics(slots["train"])
     n_frames = model_cfg.history_len + model_cfg.pred_len
-    train_windows = SplitWindows(options.data_dir, "train", slots["train"], n_frames, model_cfg.frameskip, stats)
+    train_windows = SplitWindows(options.data_dir, "train", slots["train"], n_frames, model_cfg.frameskip, stats,
+                                 max_episodes=options.max_episodes)
     val_windows = SplitWindows(options.data_dir, "val", slots["val"], n_frames, model_cfg.frameskip, stats)
     if len(train_windows) < cfg.batch_size:
         raise ValueError(f"the train split has {len(train_windows)} windows of {n_frames} frames, fewer than "
