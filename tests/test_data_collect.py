@@ -130,3 +130,16 @@ def test_cli_collect_stats_and_errors(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "no goal statistics" in capsys.readouterr().out
     assert main(["lab", "expert-eval", "--episodes", "0"]) == 2
     assert "episodes >= 1" in capsys.readouterr().err
+
+
+def test_pixels_are_rendered_on_read_unless_stored(reference: Path, tmp_path: Path) -> None:
+    import dataclasses
+
+    assert not (reference / "train" / "pixels.npy").exists()
+    assert PushTDataset(reference).meta["pixels"] == "rendered"
+    stored = tmp_path / "stored"
+    collect(dataclasses.replace(TINY, store_pixels=True), stored, workers=1, progress=False)
+    assert (stored / "train" / "pixels.npy").is_file() and "pixels" not in PushTDataset(stored).meta
+    drawn, saved = _arrays(reference), _arrays(stored)
+    for name in drawn:
+        assert drawn[name].tobytes() == saved[name].tobytes(), name  # what reads it cannot tell

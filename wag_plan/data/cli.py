@@ -13,7 +13,8 @@ def _collect(args: argparse.Namespace) -> int:
     from wag_plan.data.collect import CollectConfig, collect
 
     cfg = CollectConfig(episodes=args.episodes, val_episodes=args.val_episodes, episode_steps=args.episode_steps,
-                        render_size=args.render_size, seed=args.seed, chunk_episodes=args.chunk_episodes)
+                        render_size=args.render_size, seed=args.seed, chunk_episodes=args.chunk_episodes,
+                        store_pixels=args.store_pixels)
     start = time.time()
     meta = collect(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
     assert meta is not None  # only max_chunks (tests) stops early
@@ -76,6 +77,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for name in ("episodes", "val_episodes", "episode_steps", "render_size", "seed", "chunk_episodes"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name),
                        help=f"default {getattr(defaults, name)}")
+    p.add_argument("--store-pixels", action="store_true",
+                   help="also write the frames to pixels.npy (12 KB a frame at 64 px); by default readers draw "
+                        "them from sim_state, byte for byte the same (docs/FORMATS.md)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (the data does not depend on it)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collect in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1,4 +1,4 @@
-"""`wag-plan collect`: expert episodes rendered into the dataset format, resumable and worker-count independent.
+"""`wag-plan collect`: expert episodes in the dataset format, resumable and worker-count independent.
 
 Each episode is seeded from ``(seed, split, index)`` alone, and episodes are
 grouped into chunks that are saved as they finish under ``OUT/.partial/``; so a
@@ -44,6 +44,9 @@ class CollectConfig:
     chunk_episodes: int = 10
     goal_zone_prob: float = 0.5  # chance that a new expert target is the env's fixed goal zone
     expert: ExpertConfig = field(default_factory=lambda: COLLECT_EXPERT)
+    # False: no pixels.npy; readers draw the frames from sim_state (the renderer is deterministic and
+    # fast), so 20,000 episodes take ~1 GB instead of ~100 GB. True: the frames are written too.
+    store_pixels: bool = False
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.val_episodes < 0 or self.episode_steps < 2 or self.chunk_episodes < 1:
@@ -125,7 +128,7 @@ def run_episode(cfg: CollectConfig, split: str, index: int) -> dict[str, np.ndar
     expert = PushExpert(cfg.expert, rng)
     target = random_target_pose(rng, cfg.goal_zone_prob)
     expert.reset(target)
-    rows = empty_rows(cfg.episode_steps, cfg.render_size)
+    rows = empty_rows(cfg.episode_steps, cfg.render_size, pixels=cfg.store_pixels)
     for t in range(cfg.episode_steps):
         sim = env.get_state()
         block = sim[2:5]
@@ -204,7 +207,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, workers: int = 1, resume
     """
     policy = {"name": "push_expert", "config": cfg.to_json()["expert"], "goal_zone_prob": cfg.goal_zone_prob}
     return write_chunked(cfg, run_episode, out, policy, workers=workers, resume=resume, progress=progress,
-                         max_chunks=max_chunks)
+                         max_chunks=max_chunks, rendered_pixels=not cfg.store_pixels)
 
 
 def write_chunked(cfg: Any, make_episode: Callable[[Any, str, int], dict[str, np.ndarray]],
