@@ -143,3 +143,31 @@ def test_pixels_are_rendered_on_read_unless_stored(reference: Path, tmp_path: Pa
     drawn, saved = _arrays(reference), _arrays(stored)
     for name in drawn:
         assert drawn[name].tobytes() == saved[name].tobytes(), name  # what reads it cannot tell
+
+
+def test_a_full_disk_is_refused_up_front_and_a_resume_finishes_the_same_data(reference: Path, tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch,
+                                                                          capsys: pytest.CaptureFixture) -> None:
+    import shutil
+    from collections import namedtuple
+
+    real = shutil.disk_usage
+    usage = namedtuple("usage", "total used free")
+    out = tmp_path / "ds"
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))
+    assert main(["collect", "--out", str(out), "--episodes", "3", "--val-episodes", "2", "--episode-steps", "20",
+                 "--render-size", "16", "--chunk-episodes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "not enough disk space for the dataset" in err and "GB free" in err
+    assert not out.exists()  # refused before anything was written
+    # The disk fills after the chunks: the split arrays are refused, the chunks stay for --resume.
+    monkeypatch.setattr(shutil, "disk_usage", real)
+    monkeypatch.setattr("wag_plan.data.collect.write_split",
+                        lambda *a, **k: (_ for _ in ()).throw(OSError(28, "not enough disk space for the split")))
+    with pytest.raises(OSError, match="not enough disk space"):
+        collect(TINY, out, workers=1, progress=False)
+    assert (out / ".partial").is_dir() and not (out / "meta.json").exists()
+    monkeypatch.undo()
+    collect(TINY, out, workers=1, resume=True, progress=False)
+    drawn, again = _arrays(reference), _arrays(out)
+    assert all(drawn[name].tobytes() == again[name].tobytes() for name in drawn)

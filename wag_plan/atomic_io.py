@@ -8,6 +8,7 @@ the new one, never a half-written one.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -18,6 +19,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+
+def require_free_space(folder: str | os.PathLike, needed_bytes: int, what: str) -> None:
+    """Refuse to start writing ``what`` into ``folder`` unless its disk has ``needed_bytes`` free.
+
+    Checked up front because a memory-mapped array on a full disk does not fail cleanly: the
+    process dies on the page it cannot write. Raises OSError(ENOSPC) naming the sizes.
+    """
+    probe = Path(folder)
+    while not probe.exists():  # the folder may not exist yet: ask its nearest existing parent
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < needed_bytes:
+        raise OSError(errno.ENOSPC, f"not enough disk space for {what}: it needs {needed_bytes / 1e9:.2f} GB, "
+                                    f"{probe} has {free / 1e9:.2f} GB free; free space (or choose another "
+                                    "folder, or a smaller job) and run the command again")
 
 
 def _umask() -> int:

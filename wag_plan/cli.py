@@ -10,6 +10,7 @@ top-level name (``wag-plan check-exploitation``) exits 2 naming its new place.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 from collections.abc import Sequence
@@ -86,6 +87,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = args.func(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"wag-plan {name}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        # A full disk: the atomic writes left no half-written file; say so rather than a traceback.
+        print(f"wag-plan {name}: error: {err.strerror}", file=sys.stderr)
         return 2
     return int(result or 0)
 

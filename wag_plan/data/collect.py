@@ -25,8 +25,8 @@ import numpy as np
 import wag_plan
 from envs import ENV_ID, REFERENCE_EXACT, PushTEnv
 from envs.geometry import SUCCESS_ANGLE_RAD, SUCCESS_POS_PX, angle_distance
-from wag_plan.atomic_io import save_npz_atomic, write_json_atomic
-from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, PIXELS_RENDERED, write_meta, write_split
+from wag_plan.atomic_io import require_free_space, save_npz_atomic, write_json_atomic
+from wag_plan.data.format import FORMAT_VERSION, PARTIAL_DIR, PIXELS_RENDERED, row_bytes, write_meta, write_split
 from wag_plan.expert import COLLECT_EXPERT, ExpertConfig, PushExpert, random_target_pose
 
 SPLIT_STREAMS = {"train": 0, "val": 1}  # SeedSequence stream per split (2 is expert-eval's)
@@ -242,11 +242,15 @@ def write_chunked(cfg: Any, make_episode: Callable[[Any, str, int], dict[str, np
         if saved != settings:
             raise ValueError(f"{out} was being collected with other settings or code ({saved}; now {settings}); "
                              "resume with the same flags and versions, or delete the folder")
-    else:
-        partial.mkdir(parents=True)
-        write_json_atomic(partial / "config.json", settings)
     chunks = _chunks(cfg)
     todo = [c for c in chunks if not _chunk_path(partial, c[0], c[1]).exists()]
+    # The chunks still to make, then the split arrays made from them (the chunks go once meta.json is written).
+    per_row = row_bytes(cfg.render_size, rendered_pixels)
+    require_free_space(out, per_row * cfg.episode_steps * (sum(c[2] for c in todo) + cfg.episodes + cfg.val_episodes),
+                       f"the dataset {out}")
+    if not partial.exists():
+        partial.mkdir(parents=True)
+        write_json_atomic(partial / "config.json", settings)
     if max_chunks is not None:
         todo = todo[:max_chunks]
     jobs = [(cfg, make_episode, split, first, count, str(partial)) for split, first, count in todo]

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from wag_plan.atomic_io import save_npy_atomic, write_json_atomic
+from wag_plan.atomic_io import require_free_space, save_npy_atomic, write_json_atomic
 from wag_plan.data.rendered import RenderedPixels
 
 FORMAT_VERSION = 1
@@ -50,6 +50,12 @@ ROW_ARRAYS: tuple[ArraySpec, ...] = (
 ROW_ARRAY_NAMES = tuple(spec.name for spec in ROW_ARRAYS)
 
 
+def row_bytes(render_size: int, rendered_pixels: bool) -> int:
+    """Bytes one row of a split takes on disk, every array included (pixels only when stored)."""
+    return sum(int(np.prod(spec.shape_tail(render_size), dtype=np.int64)) * np.dtype(spec.dtype).itemsize
+               for spec in ROW_ARRAYS if not (rendered_pixels and spec.name == "pixels"))
+
+
 def write_split(folder: str | os.PathLike, episodes: Iterable[dict[str, np.ndarray]], n_steps: int,
                 render_size: int, rendered_pixels: bool = False) -> None:
     """Write one split from its episodes, in order, without holding them all in memory.
@@ -61,6 +67,7 @@ def write_split(folder: str | os.PathLike, episodes: Iterable[dict[str, np.ndarr
     and renamed when complete; ``episode_ends.npy`` goes last.
     """
     folder = Path(folder)
+    require_free_space(folder, n_steps * row_bytes(render_size, rendered_pixels), f"the split {folder}")
     folder.mkdir(parents=True, exist_ok=True)
     outputs: dict[str, tuple[Path, np.memmap]] = {}
     ends: list[int] = []
