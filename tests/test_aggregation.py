@@ -319,3 +319,15 @@ def test_config_from_takes_a_checkpoints_model_config_and_flags_override_it(two_
         config("--config-from", str(saved), "--predictor", "cjepa")
     with pytest.raises(FileNotFoundError):
         config("--config-from", str(tmp_path / "missing.pt"))
+
+
+def test_extra_data_of_another_render_size_or_format_is_refused(two_datasets: tuple[Path, Path],
+                                                                 tmp_path: Path) -> None:
+    main_dir, _ = two_datasets
+    for key, value in (("render_size", 96), ("format_version", 2)):
+        other = make_fake_dataset(tmp_path / f"other_{key}", train_episodes=2, seed=2)
+        meta = json.loads((other / "meta.json").read_text())
+        (other / "meta.json").write_text(json.dumps({**meta, key: value}))
+        with pytest.raises(ValueError, match=f"has {key} {value}, --data .* a training mix needs one {key}"):
+            train(_options(main_dir, tmp_path / f"refused_{key}", extra_data=(other,)))
+        assert not (tmp_path / f"refused_{key}" / "last.pt").exists()

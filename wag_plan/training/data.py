@@ -198,9 +198,16 @@ def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash
     if Path(main_data).resolve() in resolved:
         raise ValueError(f"--extra-data names --data's own directory {main_data}: its windows are in every epoch "
                          "already; give only other datasets")
+    main_meta = read_dataset_meta(Path(main_data))
     train_parts, val_parts = [], []
     for extra in map(Path, dirs):
-        read_dataset_meta(extra)
+        meta = read_dataset_meta(extra)
+        # One encoder reads them all, so their frames must be of one size and format.
+        for key in ("render_size", "format_version"):
+            if meta.get(key) != main_meta.get(key):
+                raise ValueError(f"--extra-data {extra} has {key} {meta.get(key)}, --data {main_data} "
+                                 f"{main_meta.get(key)}: a training mix needs one {key}; make the extra set from "
+                                 f"--data (`wag-plan derive --source {main_data}`) or collect it at the same settings")
         require_slot_cache(extra, encoder_hash, "--extra-data", "the encoder of --data's", "ENCODER")
         slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
         train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats), repeat))
