@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 TINY = ["--episodes", "3", "--val-episodes", "2", "--episode-steps", "60", "--encoder-kind", "state",
+        "--derived-episodes", "4", "--derived-val-episodes", "2",
         "--predictor-epochs", "1", "--predictor-batch-size", "16", "--proposal-epochs", "1",
         "--proposal-width", "32", "--proposal-hidden-layers", "1", "--eval-seeds", "0", "--eval-episodes", "2",
         "--eval-samples", "20", "--eval-iterations", "2", "--device", "cpu", "--workers", "1"]
@@ -37,6 +38,11 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert all(stage["status"] == "finished" for stage in provenance["stages"].values())
     assert all("git_commit" in stage for name, stage in provenance["stages"].items() if name != "assemble")
     assert provenance["dataset"]["stats"]["episodes"] == 5
+    # The planner-style episodes were derived, encoded and trained on beside the expert's.
+    assert provenance["derived_dataset"]["stats"]["episodes"] == 6
+    assert provenance["derived_dataset"]["meta"]["policy"]["name"] == "derived_planner"
+    assert provenance["predictor"]["training_log"]["data"]["extra_data"] == [str(out / "data-planner")]
+    assert provenance["predictor"]["training_log"]["data"]["extra_windows"] > 0
     assert provenance["evaluate"]["seeds"][0]["episodes"] == 2
     assert provenance["evaluate_policy"]["planner"] == "policy"
     closed = provenance["evaluate_policy_closed_loop"]
@@ -58,12 +64,12 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     # A second run finds every stage done and re-runs none of them.
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count("done earlier, skipped") == 14
+    assert second.stdout.count("done earlier, skipped") == 17
 
     # --rerun-from runs that stage and the later ones again; their old outputs are kept aside.
     third = _reproduce(out, "--rerun-from", "evaluate-policy")
     assert third.returncode == 0, third.stderr[-3000:]
-    assert third.stdout.count("done earlier, skipped") == 10
+    assert third.stdout.count("done earlier, skipped") == 13
     assert len(list((out / "superseded").glob("*/eval-policy/results.json"))) == 1
     assert (out / "eval-policy" / "results.json").is_file()
     unknown = _reproduce(out, "--rerun-from", "nonsense")
@@ -87,7 +93,8 @@ def test_rerun_from_train_forgets_it_the_later_stages_and_the_assembly(tmp_path:
     assert (moved / "predictor" / "best.pt").read_text() == "old" and not (out / "predictor").exists()
     assert (out / "data").is_dir()  # collect comes before train: untouched
     kept = set(json.loads((out / "stages.json").read_text()))
-    assert kept == {"collect", "data-stats", "train-encoder", "encoder-report", "encode"}
+    assert kept == {"collect", "data-stats", "derive", "derived-stats", "train-encoder", "encoder-report", "encode",
+                    "encode-derived"}
 
 
 def test_a_negative_loss_weight_is_refused_before_any_stage_runs(tmp_path: Path) -> None:
@@ -149,6 +156,22 @@ def test_counts_below_one_are_refused_up_front() -> None:
         ReproduceConfig(proposal_width=0, eval_samples=0)
     with pytest.raises(ValueError, match="--encoder-minutes and --predictor-minutes must be > 0"):
         ReproduceConfig(encoder_minutes=0)
+    with pytest.raises(ValueError, match="--derived-episodes >= 0"):
+        ReproduceConfig(derived_episodes=-1)
+    with pytest.raises(ValueError, match="--derived-val-episodes >= 1"):
+        ReproduceConfig(derived_val_episodes=0)
+
+
+def test_no_derived_episodes_drops_their_stages_and_the_extra_data() -> None:
+    from wag_plan.reproduce import ReproduceConfig, pipeline_stages
+
+    out = Path("/tmp/run")
+    plain = pipeline_stages(ReproduceConfig(derived_episodes=0), out)
+    assert not {"derive", "derived-stats", "encode-derived"} & {s.name for s in plain}
+    assert "--extra-data" not in next(s for s in plain if s.name == "train").argv
+    names = [s.name for s in pipeline_stages(ReproduceConfig(), out)]
+    assert names.index("collect") < names.index("derive") < names.index("encode") < names.index("encode-derived") \
+        < names.index("train")
 
 
 def test_edge_messages_reach_the_train_stage_and_the_default_keeps_its_arguments(tmp_path: Path) -> None:

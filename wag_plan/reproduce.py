@@ -1,8 +1,10 @@
 """`wag-plan reproduce`: the whole pipeline, with the defaults that made the shipped checkpoint.
 
 Stages run in order, each one an ordinary ``wag-plan`` command (so every
-figure can be rerun by hand): collect, data-stats, train-encoder,
-encoder-report, encode, train, train-proposal, export-episodes, then the
+figure can be rerun by hand): collect, data-stats, derive (planner-style
+episodes from the collected states) and its data-stats, train-encoder,
+encoder-report, encode (both datasets), train (on both), train-proposal,
+export-episodes, then the
 checkpoint folder is assembled and evaluated six ways (the published CEM
 protocol, the headline; CEM started from the proposal policy; the proposal
 policy alone, executing each plan whole and replanned every block; CEM from
@@ -70,6 +72,12 @@ class ReproduceConfig:
     episodes: int = 2000
     val_episodes: int = 150
     episode_steps: int = 200
+    # Planner-style episodes (`wag-plan derive`) from the collected states, joined to the predictor's
+    # training windows (`train --extra-data`); 0 leaves them out. Measured with the MLP on true-pose
+    # tokens at equal steps: the published CEM 79.3% -> 84.0% on seeds 0 1 2, 75.3% -> 80.7% on 3 4 5,
+    # paired 24 vs 9 episodes over the 300, p = 0.014 (docs/EXPERIMENTS.md, "Planner-style data").
+    derived_episodes: int = 4000
+    derived_val_episodes: int = 200
     # The shipped recipe. `--encoder-kind pose --encoder-minutes 20` (its 12,000 steps end in ~12 min)
     # wins every encoder measurement, but its pipeline is not measured to plan better yet: WaG + CEM
     # 26.0% with a predictor cut at 8 of 12 epochs (docs/EXPERIMENTS.md, "The pose encoder").
@@ -83,10 +91,11 @@ class ReproduceConfig:
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
-    # A cosine schedule over this many epochs: the run finishes at its lowest rate, its val loss flat
-    # over its last epochs (0.1251, 0.1257, 0.1245, 0.1247 over epochs 17-20; 14 epochs ended at 0.1355,
-    # still falling), in 44 to 54 min on 2 cores (133 to 160 s an epoch), inside the 60-minute cap.
-    predictor_epochs: int = 20
+    # A cosine schedule over this many epochs: the run finishes at its lowest rate. Expert data alone
+    # took 20 epochs (val loss flat over epochs 17-20: 0.1251, 0.1257, 0.1245, 0.1247; 44 to 54 min on
+    # 2 cores); the derived episodes double an epoch's windows, so 10 epochs take the same steps and
+    # time, as the MLP's 13 against 26 did when the planner-style data was measured.
+    predictor_epochs: int = 10
     predictor_batch_size: int = 256
     predictor_minutes: float = 60.0
     pred_len: int = 5
@@ -128,6 +137,10 @@ class ReproduceConfig:
                              f"{self.trust_region_weight}")
         if not 0.0 <= self.lr_final <= 1.0:  # the range TrainConfig accepts
             raise ValueError(f"--lr-final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
+        if self.derived_episodes < 0 or self.derived_val_episodes < 0 or \
+                (self.derived_episodes > 0 and self.derived_val_episodes == 0):
+            raise ValueError(f"--derived-episodes >= 0 (0: none) and, with derived episodes, --derived-val-episodes "
+                             f">= 1; got {self.derived_episodes} and {self.derived_val_episodes}")
         counts = {"--workers": self.workers, "--episodes": self.episodes, "--val-episodes": self.val_episodes,
                   "--episode-steps": self.episode_steps, "--predictor-epochs": self.predictor_epochs,
                   "--predictor-batch-size": self.predictor_batch_size, "--pred-len": self.pred_len,
@@ -199,6 +212,8 @@ class StageLog:
 def _paths(out: Path) -> dict[str, Path]:
     return {
         "data": out / "data",
+        "derived": out / "data-planner",
+        "derived_stats": out / "data_planner_stats.json",
         "encoder": out / "encoder.pt",
         "predictor_run": out / "predictor",
         "proposal_run": out / "proposal",
@@ -230,6 +245,16 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
         return Stage(name, ["evaluate", "--seeds", *seeds, "--checkpoint", str(ckpt), "--model", model,
                             *planner, "--episodes", str(cfg.eval_episodes), "--out", str(results),
                             "--device", cfg.device, "--no-progress", *planner_budget], None, outputs=(results,))
+    derived_stages: list[Stage] = [] if cfg.derived_episodes == 0 else [
+        Stage("derive", ["derive", "--source", str(p["data"]), "--out", str(p["derived"]), "--kind", "planner",
+                         "--episodes", str(cfg.derived_episodes), "--val-episodes", str(cfg.derived_val_episodes),
+                         "--seed", str(cfg.seed), "--workers", str(cfg.workers), "--no-progress"],
+              "--resume", p["derived"] / ".partial", outputs=(p["derived"],)),
+        Stage("derived-stats", ["data-stats", str(p["derived"]), "--json", str(p["derived_stats"])], None,
+              outputs=(p["derived_stats"],)),
+        Stage("encode-derived", ["encode", "--data", str(p["derived"]), "--checkpoint", str(p["encoder"]),
+                                 "--device", cfg.device], None, outputs=(p["derived"] / "slots",)),
+    ]
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
                           "--seed", str(cfg.seed), "--episodes", str(cfg.episodes),
@@ -238,6 +263,7 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
         Stage("data-stats", ["data-stats", str(p["data"]), "--json", str(p["data_stats"]),
                              "--preview", str(out / "data_preview.png")], None,
               outputs=(p["data_stats"], out / "data_preview.png")),
+        *derived_stages[:2],
         Stage("train-encoder", ["train-encoder", "--data", str(p["data"]), "--out", str(p["encoder"]),
                                 "--kind", cfg.encoder_kind, "--minutes", str(cfg.encoder_minutes),
                                 "--keep", cfg.encoder_keep, "--device", cfg.device, "--seed", str(cfg.seed)],
@@ -250,6 +276,7 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               None, outputs=(p["encoder_report"], out / "encoder_report.png", out / "encoder_ruler.png")),
         Stage("encode", ["encode", "--data", str(p["data"]), "--checkpoint", str(p["encoder"]),
                          "--device", cfg.device], None, outputs=(p["data"] / "slots",)),
+        *derived_stages[2:],
         Stage("train", ["train", "--data", str(p["data"]), "--predictor", cfg.predictor,
                         "--out", str(p["predictor_run"]), "--epochs", str(cfg.predictor_epochs),
                         "--batch-size", str(cfg.predictor_batch_size),
@@ -259,7 +286,8 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--lr-schedule", cfg.lr_schedule, "--lr-final", str(cfg.lr_final),
                         *(["--action-edges", cfg.action_edges, "--masking", cfg.masking]
                           if cfg.predictor == "wag" else []),
-                        *(["--messages", cfg.messages] if cfg.messages != "node" else [])],
+                        *(["--messages", cfg.messages] if cfg.messages != "node" else []),
+                        *(["--extra-data", str(p["derived"])] if derived_stages else [])],
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
                                  "--epochs", str(cfg.proposal_epochs), "--batch-size", str(cfg.predictor_batch_size),
@@ -410,6 +438,9 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "versions": versions(),  # when this file was written; stages[...]["git_commit"]: when each ran
         "dataset": {"meta": {k: data_meta.get(k) for k in ("seed", "render_size", "splits", "policy", "stats")},
                     "stats": read_json(p["data_stats"])},
+        "derived_dataset": None if cfg.derived_episodes == 0 else {
+            "meta": {k: (read_json(p["derived"] / "meta.json") or {}).get(k) for k in ("seed", "splits", "policy")},
+            "stats": read_json(p["derived_stats"])},
         "encoder": {"kind": cfg.encoder_kind, "metrics": read_json(p["encoder_report"])},
         "predictor": {"kind": cfg.predictor, "training_log": train_log},
         "proposal": {"training_log": read_json(p["proposal_run"] / "log.json")},
@@ -503,6 +534,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=defaults.episodes, help="training episodes to collect")
     p.add_argument("--val-episodes", type=int, default=defaults.val_episodes)
     p.add_argument("--episode-steps", type=int, default=defaults.episode_steps)
+    p.add_argument("--derived-episodes", type=int, default=defaults.derived_episodes,
+                   help="planner-style episodes derived from the collected states and trained on beside them "
+                        "(`wag-plan derive`; 0: none)")
+    p.add_argument("--derived-val-episodes", type=int, default=defaults.derived_val_episodes)
     p.add_argument("--encoder-kind", choices=("pose", "supervised", "unsupervised", "state"),
                    default=defaults.encoder_kind)
     p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
@@ -564,6 +599,7 @@ def _main(args: argparse.Namespace) -> int:
 def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
     return ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
                            val_episodes=args.val_episodes, episode_steps=args.episode_steps,
+                           derived_episodes=args.derived_episodes, derived_val_episodes=args.derived_val_episodes,
                            encoder_kind=args.encoder_kind,
                            encoder_minutes=args.encoder_minutes, encoder_keep=args.encoder_keep,
                            predictor=args.predictor,
