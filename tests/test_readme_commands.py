@@ -33,11 +33,12 @@ REMOVED = ("cem-grad", "cem-policy-grad", "--refine-steps", "--refine-lr", "--pr
 # Appended to each smoke-run command, by command name: budgets small enough to run in seconds.
 TINY = {
     "collect": ["--episodes", "2", "--val-episodes", "2", "--episode-steps", "60", "--workers", "1", "--no-progress"],
+    "derive": ["--episodes", "4", "--val-episodes", "2", "--workers", "1", "--no-progress"],
     "data-stats": [],
     "train-encoder": ["--steps", "2", "--val-every", "2", "--batch-size", "4", "--threads", "1"],
     "encoder-report": ["--frames", "16", "--threads", "1"],
     "encode": ["--threads", "1"],
-    "train": ["--epochs", "1", "--batch-size", "16", "--threads", "1", "--no-progress"],
+    "train": ["--epochs", "1", "--batch-size", "16", "--threads", "1", "--no-progress", "--max-episodes", "2"],
     "train-proposal": ["--epochs", "1", "--batch-size", "16", "--width", "32", "--hidden-layers", "1",
                        "--threads", "1", "--no-progress"],
     "export-episodes": [],
@@ -53,7 +54,7 @@ NOT_RUN = {
     "lab": "the README only points to `wag-plan lab --help`",
 }
 # The pipeline's order, so that each command finds what the earlier ones wrote.
-STAGES = ("collect", "data-stats", "train-encoder", "encoder-report", "encode", "train", "train-proposal",
+STAGES = ("collect", "derive", "data-stats", "train-encoder", "encoder-report", "encode", "train", "train-proposal",
           "export-episodes", "evaluate", "compare")
 # The assembled checkpoint's files, from the README's training commands' outputs.
 CHECKPOINT = "checkpoints/pusht"
