@@ -5,8 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 from wag_plan.atomic_io import write_json_atomic
+
+
+def _write_dataset(write: Any, cfg: Any, args: argparse.Namespace) -> tuple[int, float]:
+    """Run ``collect`` or ``derive`` with the CLI's --out/--workers/--resume/--no-progress;
+    returns the dataset's step count and the seconds it took."""
+    start = time.time()
+    meta = write(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
+    assert meta is not None  # only max_chunks (tests) stops early
+    return sum(s["steps"] for s in meta["splits"].values()), time.time() - start
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -15,12 +25,9 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(episodes=args.episodes, val_episodes=args.val_episodes, episode_steps=args.episode_steps,
                         render_size=args.render_size, seed=args.seed, chunk_episodes=args.chunk_episodes,
                         store_pixels=args.store_pixels)
-    start = time.time()
-    meta = collect(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
-    assert meta is not None  # only max_chunks (tests) stops early
-    steps = sum(s["steps"] for s in meta["splits"].values())
+    steps, seconds = _write_dataset(collect, cfg, args)
     print(f"collected {cfg.episodes} train + {cfg.val_episodes} val episodes ({steps} steps, "
-          f"{cfg.render_size} px) into {args.out} in {time.time() - start:.0f} s")
+          f"{cfg.render_size} px) into {args.out} in {seconds:.0f} s")
     return 0
 
 
@@ -31,12 +38,9 @@ def _derive(args: argparse.Namespace) -> int:
     cfg = DeriveConfig(source=args.source, kind=args.kind, episodes=args.episodes, val_episodes=args.val_episodes,
                        episode_steps=args.episode_steps, seed=args.seed, chunk_episodes=args.chunk_episodes,
                        render_size=PushTDataset(args.source).render_size)
-    start = time.time()
-    meta = derive(cfg, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress)
-    assert meta is not None  # only max_chunks (tests) stops early
-    steps = sum(s["steps"] for s in meta["splits"].values())
+    steps, seconds = _write_dataset(derive, cfg, args)
     print(f"derived {cfg.episodes} train + {cfg.val_episodes} val {cfg.kind} episodes ({steps} steps) from "
-          f"{args.source} into {args.out} in {time.time() - start:.0f} s")
+          f"{args.source} into {args.out} in {seconds:.0f} s")
     return 0
 
 
