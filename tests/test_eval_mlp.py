@@ -60,3 +60,14 @@ def test_the_pose_cost_is_refused_for_the_mlp():
 
     with pytest.raises(ValueError, match="not fitted for --model mlp"):
         EvaluateOptions(model="mlp", cost=LatentCostConfig(space="pose"))
+
+
+def test_check_exploitation_probes_the_mlp(checkpoint, tmp_path, capsys):
+    out = tmp_path / "exploit.json"
+    assert main(["lab", "check-exploitation", "--model", "mlp", "--checkpoint", str(checkpoint), "--seed", "0",
+                 "--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "4",
+                 "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["episodes"] >= 1 and "summary: seed 0" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # the simulator has no model errors to probe
+        main(["lab", "check-exploitation", "--model", "oracle", "--checkpoint", str(checkpoint)])
