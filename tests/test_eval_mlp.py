@@ -7,6 +7,8 @@ import json
 import math
 import shutil
 
+import numpy as np
+
 import pytest
 
 from helpers_eval import write_tiny_checkpoint
@@ -71,3 +73,60 @@ def test_check_exploitation_probes_the_mlp(checkpoint, tmp_path, capsys):
     assert result["episodes"] >= 1 and "summary: seed 0" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # the simulator has no model errors to probe
         main(["lab", "check-exploitation", "--model", "oracle", "--checkpoint", str(checkpoint)])
+
+
+def test_check_exploitation_reports_the_pose_gap_of_the_plan(checkpoint, tmp_path):
+    """On state tokens the pose gap is read off the metric slots; the summary is the records' medians."""
+    from wag_plan.encoders.pose_readout import pose_errors
+
+    out = tmp_path / "exploit.json"
+    assert main(["lab", "check-exploitation", "--model", "mlp", "--checkpoint", str(checkpoint), "--seed", "0",
+                 "--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "0",
+                 "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    gap, rows = result["pose_gap"], result["records"]
+    assert gap["decoder"] == "the encoder's metric slots" and gap["episodes"] == len(rows) >= 1
+    expected = pose_errors(np.array([r["predicted_pose"] for r in rows]), np.array([r["true_pose"] for r in rows]))
+    for key, value in expected.items():
+        assert gap[key] == pytest.approx(value)
+
+
+def test_the_pose_gap_reads_encoded_latents_exactly_and_executes_the_plan(checkpoint):
+    """The decoder returns an encoded state's own pose, and the simulator half of the gap is where the
+    plan truly ends: the recorded actions end at the goal (within 2 px, 0.02 rad)."""
+    from envs.geometry import goal_errors
+    from wag_plan.evaluation.agents.build import build_agent
+    from wag_plan.evaluation.config import ProtocolConfig
+    from wag_plan.evaluation.episodes import build_episodes, load_bundle
+    from wag_plan.evaluation.options import EvaluateOptions
+    from wag_plan.lab.exploitation import recorded_relative_actions
+    from wag_plan.lab.pose_gap import PlanSimulator, PoseGap, predicted_pose_reader
+
+    protocol = ProtocolConfig(episodes_per_seed=3)
+    bundle = load_bundle(checkpoint / "episodes.npz")
+    agent, _, _ = build_agent(EvaluateOptions(seeds=(0,), checkpoint=checkpoint, protocol=protocol, model="mlp"),
+                              bundle)
+    episodes = build_episodes(bundle, 0, 3, protocol.goal_offset)
+    reader, why = predicted_pose_reader(checkpoint, agent.model, "mlp")
+    assert reader is not None and why == ""
+    goals = np.stack([e.goal_state for e in episodes])  # (3, 7)
+    pixels = np.zeros((3, 1, bundle.render_size, bundle.render_size, 3), np.uint8)  # the state encoder ignores them
+    encoded = agent.model.encode(pixels, goals[:, None, [0, 1, 5, 6]].astype(np.float32),
+                                 goals[:, None].astype(np.float32)).take_time(0)
+    poses = reader(encoded)
+    np.testing.assert_allclose(poses[:, :4], goals[:, :4], atol=1e-2)
+    assert np.all(goal_errors(poses, goals)[1] < 1e-3)
+    gap = PoseGap(reader, PlanSimulator(episodes, bundle.render_size, bundle.with_target))
+    gap.record([0, 1, 2], encoded, recorded_relative_actions(bundle, episodes, protocol.steps_per_plan))
+    summary = gap.summary()
+    assert summary["block_px"] < 2.0 and summary["angle_rad"] < 0.02 and summary["within_success"] == 1.0
+
+
+def test_without_a_pose_decoder_the_gap_says_how_to_get_one(checkpoint, tmp_path):
+    from types import SimpleNamespace
+
+    from wag_plan.lab.pose_gap import predicted_pose_reader
+
+    pixel_model = SimpleNamespace(encoder=SimpleNamespace(metric_slots=False))
+    reader, why = predicted_pose_reader(tmp_path, pixel_model, "wag")
+    assert reader is None and "fit-pose-readout" in why and "pose_readout.pt" in why
