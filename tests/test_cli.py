@@ -9,7 +9,8 @@ import pytest
 from wag_plan.cli import LAB, build_parser, main, subcommands
 
 PIPELINE = ["collect", "derive", "import-zarr", "data-stats", "train-encoder", "encoder-report", "encode", "train",
-            "train-proposal", "export-episodes", "evaluate", "compare", "reproduce"]
+            "train-proposal", "export-episodes", "evaluate", "compare", "plan-elites",
+            "reproduce"]
 LAB_COMMANDS = ["check-exploitation", "probe-predictor", "plot-costs", "fit-pose-readout", "label-proposal",
                 "label-fit", "aggregate", "expert-eval"]
 

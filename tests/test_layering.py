@@ -29,6 +29,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("training",),
     ("proposal",),
     ("evaluation",),
+    ("harvest",),
     ("reproduce",),
     ("lab",),
     ("cli",),

@@ -23,6 +23,7 @@ PIPELINE_MODULES: tuple[str, ...] = (
     "wag_plan.proposal.training",  # train-proposal
     "wag_plan.evaluation.cli",  # export-episodes, evaluate
     "wag_plan.evaluation.report.compare",  # compare
+    "wag_plan.harvest.cli",  # plan-elites
     "wag_plan.reproduce",  # reproduce
 )
 

@@ -32,12 +32,19 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _derive(args: argparse.Namespace) -> int:
-    from wag_plan.data.derive import DeriveConfig, derive
+    from wag_plan.data.derive import DeriveConfig, derive, elites_config
     from wag_plan.data.format import PushTDataset
 
-    cfg = DeriveConfig(source=args.source, kind=args.kind, episodes=args.episodes, val_episodes=args.val_episodes,
-                       episode_steps=args.episode_steps, seed=args.seed, chunk_episodes=args.chunk_episodes,
-                       render_size=PushTDataset(args.source).render_size)
+    counts = {name: getattr(args, name) for name in ("episodes", "val_episodes", "episode_steps")
+              if getattr(args, name) is not None}
+    if args.kind == "elites" and counts:
+        raise ValueError(f"derive --kind elites takes its episodes from --plans; drop "
+                         f"{', '.join('--' + n.replace('_', '-') for n in counts)}")
+    cfg = DeriveConfig(source=args.source, kind=args.kind, seed=args.seed, chunk_episodes=args.chunk_episodes,
+                       render_size=PushTDataset(args.source).render_size,
+                       plans=None if args.plans is None else str(args.plans), **counts)
+    if cfg.kind == "elites":
+        cfg = elites_config(cfg)
     steps, seconds = _write_dataset(derive, cfg, args)
     print(f"derived {cfg.episodes} train + {cfg.val_episodes} val {cfg.kind} episodes ({steps} steps) from "
           f"{args.source} into {args.out} in {seconds:.0f} s")
@@ -102,8 +109,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="dataset directory to create")
     p.add_argument("--kind", choices=DERIVE_KINDS, default=derived.kind,
                    help="planner: the source's first 15 steps, then CEM-style blocks; replay: the source's "
-                        f"actions with noise (default {derived.kind})")
-    for name in ("episodes", "val_episodes", "episode_steps", "seed", "chunk_episodes"):
+                        "actions with noise; elites: the source's 15 steps before each plan of --plans, then the "
+                        f"plan (default {derived.kind})")
+    p.add_argument("--plans", help="elites: the plan set `wag-plan plan-elites` wrote; it sets the episode counts "
+                                   "and lengths")
+    for name in ("episodes", "val_episodes", "episode_steps"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
+                       help=f"default {getattr(derived, name)} (elites: set by --plans)")
+    for name in ("seed", "chunk_episodes"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(derived, name),
                        help=f"default {getattr(derived, name)}")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (the data does not depend on it)")

@@ -18,6 +18,10 @@ cost minutes:
 - ``replay``: the source's relative actions replayed with per-step Gaussian noise of std
   ``level * sigma`` (``level`` drawn per episode from ``noise_levels``), as the peers'
   noisy replays of demonstrations.
+- ``elites``: the plans of a plan set (``plans``, wag_plan/data/plans.py; `wag-plan plan-elites`
+  keeps the cheapest candidates of every CEM iteration at planning calls from the source's
+  states): the source's ``prefix_steps`` recorded steps before the planning call's row, then
+  the plan's actions. Episode ``i`` of a split is that split's plan ``i``.
 
 Every derived episode is a real trajectory of our simulator (re-simulated from its first row,
 it reproduces bit for bit) in the format of
@@ -42,14 +46,17 @@ from envs import PushTEnv
 from envs.pusht_env import RELATIVE_ACTION_HIGH, RELATIVE_ACTION_LOW, RELATIVE_ACTION_SCALE
 from wag_plan.data.collect import SPLIT_STREAMS, empty_rows, record_step, write_chunked
 from wag_plan.data.format import PushTDataset, Split
+from wag_plan.data.plans import PlanSet, SplitPlans
 
-DERIVE_KINDS = ("planner", "replay")
-KIND_STREAMS = {"planner": 10, "replay": 11}  # SeedSequence streams, apart from collect's
+DERIVE_KINDS = ("planner", "replay", "elites")
+KIND_STREAMS = {"planner": 10, "replay": 11, "elites": 12}  # SeedSequence streams, apart from collect's
 
 
 @dataclass(frozen=True)
 class DeriveConfig:
-    """What `wag-plan derive` makes from a source dataset (``source``: its directory)."""
+    """What `wag-plan derive` makes from a source dataset (``source``: its directory). ``plans``: the
+    plan set the ``elites`` kind executes (its episode counts and lengths follow from it,
+    ``elites_config``)."""
 
     source: str
     kind: str = "planner"
@@ -63,6 +70,7 @@ class DeriveConfig:
     prefix_steps: int = 15  # planner: the source's own steps first (3 blocks of history)
     block_widths: tuple[float, ...] = (0.25, 0.5, 1.0)  # planner: per-step std within a block, x sigma
     noise_levels: tuple[float, ...] = (0.25, 0.5, 1.0)  # replay: per-step noise std, x sigma
+    plans: str | None = None  # elites: the plan set file
 
     def __post_init__(self) -> None:
         if self.kind not in DERIVE_KINDS:
@@ -77,6 +85,8 @@ class DeriveConfig:
             raise ValueError(f"block_widths must be fractions in (0, 1], got {self.block_widths}")
         if not self.noise_levels or any(v < 0 for v in self.noise_levels):
             raise ValueError(f"noise_levels must be >= 0, got {self.noise_levels}")
+        if (self.kind == "elites") != (self.plans is not None):
+            raise ValueError("derive --kind elites needs --plans FILE (`wag-plan plan-elites`), and only it takes one")
 
     def to_json(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -95,11 +105,36 @@ def _source(cfg: DeriveConfig, split: str) -> tuple[Split, np.ndarray, np.ndarra
     return _SOURCES[key]
 
 
+_PLAN_SETS: dict[str, PlanSet] = {}
+
+
+def _plans(cfg: DeriveConfig) -> PlanSet:
+    """The elites kind's plan set, read once per process."""
+    assert cfg.plans is not None
+    if cfg.plans not in _PLAN_SETS:
+        _PLAN_SETS[cfg.plans] = PlanSet.load(cfg.plans)
+    return _PLAN_SETS[cfg.plans]
+
+
+def elites_config(cfg: DeriveConfig) -> DeriveConfig:
+    """``cfg`` with the episode counts and length of its plan set: one episode per plan, the
+    source's ``prefix_steps`` steps, then the plan's."""
+    plans = PlanSet.load(cfg.plans)
+    counts = {name: len(plans.splits.get(name, SplitPlans.empty(plans.steps))) for name in ("train", "val")}
+    if counts["train"] == 0:
+        raise ValueError(f"{cfg.plans} holds no train plans")
+    return dataclasses.replace(cfg, episodes=counts["train"], val_episodes=counts["val"],
+                               episode_steps=cfg.prefix_steps + plans.steps)
+
+
 def derive_origin(cfg: DeriveConfig, split: str, index: int) -> tuple[int, int, np.random.Generator]:
     """Where derived episode ``index`` starts: (source episode, row within it) and the generator that
     goes on to draw its actions. Seeded from ``(seed, kind, split, index)`` alone."""
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, KIND_STREAMS[cfg.kind], SPLIT_STREAMS[split],
                                                         index]))
+    if cfg.kind == "elites":
+        plans = _plans(cfg).splits[split]
+        return int(plans.episode[index]), int(plans.row[index]) - cfg.prefix_steps, rng
     source = _source(cfg, split)[0]
     need = cfg.prefix_steps if cfg.kind == "planner" else cfg.episode_steps
     lengths = np.diff(np.concatenate([[0], source.episode_ends]))
@@ -135,12 +170,15 @@ def derive_episode(cfg: DeriveConfig, split: str, index: int) -> dict[str, np.nd
     level = float(rng.choice(cfg.noise_levels))
     block_mean = mu
     width = 1.0
+    plan = _plans(cfg).splits[split].actions[index] if cfg.kind == "elites" else None
     for t in range(cfg.episode_steps):
         sim = env.get_state()
-        if cfg.kind == "planner" and t < cfg.prefix_steps:
+        if cfg.kind in ("planner", "elites") and t < cfg.prefix_steps:
             action = np.asarray(source.action_abs[t0 + t], dtype=np.float32)  # the source's recorded target
         else:
-            if cfg.kind == "planner":
+            if plan is not None:
+                rel = np.asarray(plan[t - cfg.prefix_steps], dtype=np.float64)
+            elif cfg.kind == "planner":
                 if (t - cfg.prefix_steps) % cfg.frameskip == 0:
                     width = float(rng.choice(cfg.block_widths))
                     block_mean = mu + np.sqrt(1.0 - width ** 2) * sigma * rng.standard_normal(2)
@@ -172,8 +210,36 @@ def derive(cfg: DeriveConfig, out: str | os.PathLike, workers: int = 1, resume: 
     for split, total in (("train", cfg.episodes), ("val", cfg.val_episodes)):
         if total and split not in ds.split_names:
             raise ValueError(f"{cfg.source} has no {split} split to derive {total} episodes from")
+    if cfg.kind == "elites":
+        _check_plans(cfg, ds)
     policy = {"name": f"derived_{cfg.kind}", "config": cfg.to_json(),
               "source_policy": ds.meta.get("policy", {}).get("name")}
     return write_chunked(cfg, derive_episode, out, policy, workers=workers, resume=resume, progress=progress,
                          max_chunks=max_chunks, rendered_pixels=True, desc=f"derive {cfg.kind}",
                          settings_extra={"source_fingerprint": source_fingerprint(cfg.source)})
+
+
+def _check_plans(cfg: DeriveConfig, ds: PushTDataset) -> None:
+    """Refuse a plan set made on another source, or whose plans do not fit the config or the source's episodes."""
+    plans = PlanSet.load(cfg.plans)
+    made_on = plans.meta.get("source_fingerprint")
+    if made_on != source_fingerprint(cfg.source):
+        raise ValueError(f"{cfg.plans} was planned on a dataset with meta.json fingerprint {made_on}, not on "
+                         f"{cfg.source} ({source_fingerprint(cfg.source)}); plan again on this source")
+    if cfg.episode_steps != cfg.prefix_steps + plans.steps:
+        raise ValueError(f"elites episodes are {cfg.prefix_steps} prefix + {plans.steps} plan steps, but the "
+                         f"config says {cfg.episode_steps}; build the config with elites_config")
+    for split, wanted in (("train", cfg.episodes), ("val", cfg.val_episodes)):
+        split_plans = plans.splits.get(split, SplitPlans.empty(plans.steps))
+        if len(split_plans) != wanted:
+            raise ValueError(f"{cfg.plans} holds {len(split_plans)} {split} plans, the config asks for {wanted}")
+        if not wanted:
+            continue
+        lengths = np.diff(np.concatenate([[0], ds[split].episode_ends]))
+        episode, start = split_plans.episode, split_plans.row - cfg.prefix_steps
+        if episode.min() < 0 or episode.max() >= len(lengths) or start.min() < 0 or \
+                np.any(split_plans.row >= lengths[episode]):
+            raise ValueError(f"{cfg.plans}: some {split} plans start outside the source's episodes or with fewer "
+                             f"than {cfg.prefix_steps} recorded steps before them")
+        if np.any(np.abs(split_plans.actions) > 1.0 + 1e-6):
+            raise ValueError(f"{cfg.plans}: {split} actions outside the env's relative action space [-1, 1]")
