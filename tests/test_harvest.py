@@ -87,12 +87,13 @@ def test_elites_episodes_are_the_source_prefix_then_the_plan_executed(source, pl
         for i in range(len(split_plans)):
             ep = rows.episode(i)
             begin = src[split_name].episode_bounds(int(split_plans.episode[i]))[0] + int(split_plans.row[i]) - 15
-            assert len(ep["sim_state"]) == 40
+            assert len(ep["sim_state"]) == 41  # the prefix, the plan, the row of the plan's last frame
             assert np.array_equal(ep["sim_state"][0], src[split_name].sim_state[begin])  # a state of the same split
             assert np.array_equal(ep["action_abs"][:15], src[split_name].action_abs[begin:begin + 15])
-            np.testing.assert_allclose(ep["action_rel"][15:], split_plans.actions[i], atol=1e-5)
+            np.testing.assert_allclose(ep["action_rel"][15:40], split_plans.actions[i], atol=1e-5)
+            np.testing.assert_allclose(ep["action_rel"][40], 0.0, atol=1e-5)  # a hold
             env, _ = restored_env(ep["sim_state"][0], 64)  # a real trajectory: re-simulated, the same rows
-            for t in range(39):
+            for t in range(40):
                 env.step_target(ep["action_abs"][t].astype(np.float64))
                 assert np.array_equal(env.get_state(), ep["sim_state"][t + 1])
 
@@ -124,3 +125,15 @@ def test_a_plan_outside_the_sources_episodes_is_refused(source, plans, tmp_path)
     with pytest.raises(ValueError, match="fewer than 15 recorded steps"):
         derive(elites_config(DeriveConfig(source=str(source), kind="elites", plans=str(bad))), tmp_path / "c",
                progress=False)
+
+
+def test_a_resumed_elites_derive_refuses_a_plan_set_rewritten_at_the_same_path(source, plans, tmp_path):
+    plan_set = PlanSet.load(plans)
+    mine = tmp_path / "plans.npz"
+    plan_set.save(mine)
+    cfg = elites_config(DeriveConfig(source=str(source), kind="elites", plans=str(mine), chunk_episodes=2))
+    assert derive(cfg, tmp_path / "d", progress=False, max_chunks=1) is None  # interrupted after one chunk
+    train = plan_set.splits["train"]
+    PlanSet({**plan_set.splits, "train": SplitPlans(train.episode, train.row, -train.actions)}, plan_set.meta).save(mine)
+    with pytest.raises(ValueError, match="plans_sha256"):
+        derive(cfg, tmp_path / "d", resume=True, progress=False)

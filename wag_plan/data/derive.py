@@ -49,6 +49,8 @@ from wag_plan.data.format import PushTDataset, Split
 from wag_plan.data.plans import PlanSet, SplitPlans
 
 DERIVE_KINDS = ("planner", "replay", "elites")
+# The row after an elites plan, which holds the frame the plan ends in (elites_config).
+ELITES_HOLD_STEPS = 1
 KIND_STREAMS = {"planner": 10, "replay": 11, "elites": 12}  # SeedSequence streams, apart from collect's
 
 
@@ -118,13 +120,15 @@ def _plans(cfg: DeriveConfig) -> PlanSet:
 
 def elites_config(cfg: DeriveConfig) -> DeriveConfig:
     """``cfg`` with the episode counts and length of its plan set: one episode per plan, the
-    source's ``prefix_steps`` steps, then the plan's."""
+    source's ``prefix_steps`` steps, the plan's, then one hold step. Rows record the frame before
+    their action, so without that last row the frame the plan ends in, the one the planner's
+    cost scores, would never be a training target."""
     plans = PlanSet.load(cfg.plans)
     counts = {name: len(plans.splits.get(name, SplitPlans.empty(plans.steps))) for name in ("train", "val")}
     if counts["train"] == 0:
         raise ValueError(f"{cfg.plans} holds no train plans")
     return dataclasses.replace(cfg, episodes=counts["train"], val_episodes=counts["val"],
-                               episode_steps=cfg.prefix_steps + plans.steps)
+                               episode_steps=cfg.prefix_steps + plans.steps + ELITES_HOLD_STEPS)
 
 
 def derive_origin(cfg: DeriveConfig, split: str, index: int) -> tuple[int, int, np.random.Generator]:
@@ -176,8 +180,9 @@ def derive_episode(cfg: DeriveConfig, split: str, index: int) -> dict[str, np.nd
         if cfg.kind in ("planner", "elites") and t < cfg.prefix_steps:
             action = np.asarray(source.action_abs[t0 + t], dtype=np.float32)  # the source's recorded target
         else:
-            if plan is not None:
-                rel = np.asarray(plan[t - cfg.prefix_steps], dtype=np.float64)
+            if plan is not None:  # the plan, then a hold (relative 0) for the row of its last frame
+                step = t - cfg.prefix_steps
+                rel = np.asarray(plan[step], dtype=np.float64) if step < len(plan) else np.zeros(2)
             elif cfg.kind == "planner":
                 if (t - cfg.prefix_steps) % cfg.frameskip == 0:
                     width = float(rng.choice(cfg.block_widths))
@@ -193,7 +198,7 @@ def derive_episode(cfg: DeriveConfig, split: str, index: int) -> dict[str, np.nd
 
 def source_fingerprint(source: str | os.PathLike) -> str:
     """sha256 (16 hex) of the source dataset's meta.json: a resumed derive must read the same source."""
-    return hashlib.sha256((Path(source) / "meta.json").read_bytes()).hexdigest()[:16]
+    return _file_sha256(Path(source) / "meta.json")
 
 
 def derive(cfg: DeriveConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
@@ -216,7 +221,13 @@ def derive(cfg: DeriveConfig, out: str | os.PathLike, workers: int = 1, resume: 
               "source_policy": ds.meta.get("policy", {}).get("name")}
     return write_chunked(cfg, derive_episode, out, policy, workers=workers, resume=resume, progress=progress,
                          max_chunks=max_chunks, rendered_pixels=True, desc=f"derive {cfg.kind}",
-                         settings_extra={"source_fingerprint": source_fingerprint(cfg.source)})
+                         settings_extra={"source_fingerprint": source_fingerprint(cfg.source),
+                                         # a plan set rewritten at the same path must not join a resumed derive
+                                         **({"plans_sha256": _file_sha256(cfg.plans)} if cfg.plans else {})})
+
+
+def _file_sha256(path: str | os.PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def _check_plans(cfg: DeriveConfig, ds: PushTDataset) -> None:
@@ -226,9 +237,10 @@ def _check_plans(cfg: DeriveConfig, ds: PushTDataset) -> None:
     if made_on != source_fingerprint(cfg.source):
         raise ValueError(f"{cfg.plans} was planned on a dataset with meta.json fingerprint {made_on}, not on "
                          f"{cfg.source} ({source_fingerprint(cfg.source)}); plan again on this source")
-    if cfg.episode_steps != cfg.prefix_steps + plans.steps:
-        raise ValueError(f"elites episodes are {cfg.prefix_steps} prefix + {plans.steps} plan steps, but the "
-                         f"config says {cfg.episode_steps}; build the config with elites_config")
+    if cfg.episode_steps != cfg.prefix_steps + plans.steps + ELITES_HOLD_STEPS:
+        raise ValueError(f"elites episodes are {cfg.prefix_steps} prefix + {plans.steps} plan + "
+                         f"{ELITES_HOLD_STEPS} hold steps, but the config says {cfg.episode_steps}; build the "
+                         "config with elites_config")
     for split, wanted in (("train", cfg.episodes), ("val", cfg.val_episodes)):
         split_plans = plans.splits.get(split, SplitPlans.empty(plans.steps))
         if len(split_plans) != wanted:

@@ -125,7 +125,7 @@ def harvest_split(agent: LatentPlanningAgent, split: Split, split_name: str, n: 
     agent.cost_fn = lambda *args, **kwargs: recorder.wrap(base_cost_fn(*args, **kwargs))  # type: ignore[method-assign]
     episodes, starts, actions = [], [], []
     try:
-        agent.reset(cfg.seed + SPLIT_STREAMS[split_name])
+        agent.reset(cfg.seed * len(SPLIT_STREAMS) + SPLIT_STREAMS[split_name])  # no overlap across seeds
         for call, r0 in enumerate(range(0, n, cfg.batch)):
             batch = rows[r0:r0 + cfg.batch]
             agent.plan(request_at(split, batch, protocol, model.history_len, agent.observes_state, r0), call)
