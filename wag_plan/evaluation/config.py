@@ -19,6 +19,8 @@ MODEL_NAMES: tuple[str, ...] = ("wag", "cjepa", "mlp", "oracle", "oracle-latent"
 # Models that plan with the true simulator (privileged baselines): the oracle scores the true
 # outcome's state, the latent oracle its rendered frame's latents (evaluation.agents.true_dynamics).
 SIMULATOR_MODELS: tuple[str, ...] = ("oracle", "oracle-latent")
+# The models with a learned predictor (a checkpoint's file), which the lab probes and plan-elites take.
+LEARNED_MODELS: tuple[str, ...] = tuple(m for m in MODEL_NAMES if m not in SIMULATOR_MODELS)
 # Planners that need no world model: they are lower bounds.
 MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "noop")
 # Planners that read the checkpoint's proposal policy (proposal.pt, ``wag-plan train-proposal``):

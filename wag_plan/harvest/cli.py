@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from wag_plan.device import apply_threads
-from wag_plan.evaluation.config import MODEL_NAMES, SIMULATOR_MODELS, PlannerConfig, budget_from_flags
+from wag_plan.evaluation.config import LEARNED_MODELS, PlannerConfig, budget_from_flags
 from wag_plan.harvest import elites as elites_module
 from wag_plan.harvest.elites import EliteHarvestConfig, harvest_elites
 
@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/pusht"),
                    help="encoder.pt, the model's predictor file, episodes.npz")
-    p.add_argument("--model", choices=[m for m in MODEL_NAMES if m not in SIMULATOR_MODELS], default="wag",
+    p.add_argument("--model", choices=LEARNED_MODELS, default="wag",
                    help="the learned predictor that plans (as wag-plan evaluate --model)")
     p.add_argument("--data", type=Path, required=True, help="the dataset whose states the calls start from")
     p.add_argument("--out", type=Path, required=True, help="the plan set to write (.npz)")

@@ -29,14 +29,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wag_plan.data.collect import SPLIT_STREAMS
 from wag_plan.data.derive import source_fingerprint
 from wag_plan.data.format import PushTDataset, Split
 from wag_plan.data.plans import PlanSet, SplitPlans
 from wag_plan.evaluation.agents.latent import LatentPlanningAgent, clip_to_action_space
 from wag_plan.evaluation.config import PlannerConfig, ProtocolConfig, RuntimeConfig
 from wag_plan.evaluation.protocol import PlanRequest
-
-SPLIT_STREAMS = {"train": 0, "val": 1}
 
 
 @dataclass(frozen=True)
@@ -124,6 +123,7 @@ def harvest_split(agent: LatentPlanningAgent, split: Split, split_name: str, n: 
     # The agent plans exactly as in evaluation; only its cost is observed on the way.
     agent.cost_fn = lambda *args, **kwargs: recorder.wrap(base_cost_fn(*args, **kwargs))  # type: ignore[method-assign]
     episodes, starts, actions = [], [], []
+    episode_begins = np.concatenate([[0], split.episode_ends[:-1]])
     try:
         agent.reset(cfg.seed * len(SPLIT_STREAMS) + SPLIT_STREAMS[split_name])  # no overlap across seeds
         for call, r0 in enumerate(range(0, n, cfg.batch)):
@@ -131,10 +131,9 @@ def harvest_split(agent: LatentPlanningAgent, split: Split, split_name: str, n: 
             agent.plan(request_at(split, batch, protocol, model.history_len, agent.observes_state, r0), call)
             kept = recorder.take()  # (b, M, H, A) z-scored tokens
             raw = model.denormalize_actions(kept).reshape(len(batch), kept.shape[1], steps, 2)
-            episode = np.searchsorted(split.episode_ends, batch, side="right")
-            begins = np.concatenate([[0], split.episode_ends[:-1]])[episode]
+            episode = split.episode_index(batch)
             episodes.append(np.repeat(episode, kept.shape[1]))
-            starts.append(np.repeat(batch - begins, kept.shape[1]))
+            starts.append(np.repeat(batch - episode_begins[episode], kept.shape[1]))
             actions.append(clip_to_action_space(raw.reshape(-1, steps, 2)).astype(np.float32))
             progress(len(batch))
     finally:
@@ -154,11 +153,12 @@ def harvest_elites(checkpoint: Path, data: Path, cfg: EliteHarvestConfig = Elite
     protocol = ProtocolConfig()
     opts = EvaluateOptions(seeds=(cfg.seed,), checkpoint=checkpoint, protocol=protocol, planner_config=planner_config,
                            runtime=RuntimeConfig(device=device), model=model)
-    agent, header, _ = build_agent(opts, load_bundle(Path(checkpoint) / "episodes.npz"))
+    bundle = load_bundle(Path(checkpoint) / "episodes.npz")
+    agent, header, _ = build_agent(opts, bundle)
     if not isinstance(agent, LatentPlanningAgent) or agent.planner_factory is None:
         raise ValueError(f"plan-elites needs a learned world model and a planner, not --model {model}")
     ds = PushTDataset(data)
-    if ds.render_size != load_bundle(Path(checkpoint) / "episodes.npz").render_size:
+    if ds.render_size != bundle.render_size:
         raise ValueError(f"{data} is rendered at {ds.render_size} px, the checkpoint's episodes at another size")
     splits = {"train": harvest_split(agent, ds["train"], "train", cfg.calls, cfg, protocol, progress)}
     if cfg.val_calls:
