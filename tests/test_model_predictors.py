@@ -40,11 +40,12 @@ def _models() -> list[torch.nn.Module]:
     return [WagPredictor(WagConfig(**TINY_WAG)).eval(),
             WagPredictor(WagConfig(**TINY_WAG, beyond_horizon="slide")).eval(),
             CJepaPredictor(CJepaConfig(**TINY_CJEPA)).eval(),
-            _perturbed(MlpPredictor(MlpConfig(**TINY_MLP))).eval()]
+            _perturbed(MlpPredictor(MlpConfig(**TINY_MLP))).eval(),
+            _perturbed(WagPredictor(WagConfig(**TINY_WAG, memory_update="residual"))).eval()]
 
 
 def _perturbed(model: torch.nn.Module) -> torch.nn.Module:
-    """The MLP's last layer starts at zero (it copies the last frame): give it weights, so that
+    """The MLP's last layer (and the residual update's) starts at zero (it copies the last frame): give it weights, so that
     what the tests compare depends on the inputs."""
     with torch.no_grad():
         for param in model.parameters():
@@ -69,7 +70,7 @@ def test_rollout_shapes_and_the_given_action_tokens(index: int) -> None:
     torch.testing.assert_close(tokens[:, :-1, action_index(4)], action_tokens)
 
 
-@pytest.mark.parametrize("index", [0, 1, 3], ids=["wag", "wag-slide", "mlp"])
+@pytest.mark.parametrize("index", [0, 1, 3, 4], ids=["wag", "wag-slide", "mlp", "wag-residual"])
 def test_later_candidate_blocks_do_not_change_earlier_frames(index: int) -> None:
     model = _models()[index]
     slots, proprio, actions, candidates = _history(4, horizon=5)
@@ -95,7 +96,7 @@ def test_cjepa_causal_attention_keeps_frames_causal() -> None:
     assert not torch.allclose(a.slots[:, 2], b.slots[:, 2])
 
 
-@pytest.mark.parametrize("index", range(4), ids=["wag", "wag-slide", "cjepa", "mlp"])
+@pytest.mark.parametrize("index", range(5), ids=["wag", "wag-slide", "cjepa", "mlp", "wag-residual"])
 def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> None:
     model = _models()[index]
     history = _history(7, horizon=5)
@@ -109,7 +110,7 @@ def test_final_only_rollout_is_the_last_frame_of_the_full_one(index: int) -> Non
         model.rollout_tokens(final)
 
 
-@pytest.mark.parametrize("index", range(4), ids=["wag", "wag-slide", "cjepa", "mlp"])
+@pytest.mark.parametrize("index", range(5), ids=["wag", "wag-slide", "cjepa", "mlp", "wag-residual"])
 def test_a_shared_history_equals_a_repeated_one(index: int) -> None:
     model = _models()[index]
     slots, proprio, actions, candidates = _history(1, horizon=4)
@@ -196,6 +197,8 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(action_edges="all"), dict(action_edges="all", graph="none", masking="random"),
      dict(messages="edge"), dict(messages="edge", action_edges="all", masking="none"),
      dict(messages="edge", graph="none", masking="random"), dict(messages="edge", graph="uniform-iid"),
+     dict(memory_update="residual"), dict(memory_update="residual", messages="edge", action_edges="all", masking="none"),
+     dict(memory_update="residual", tgnn=False, memory_predictor=False),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -262,6 +265,50 @@ def test_edge_messages_are_checked_and_saved_in_the_config(tmp_path: Path) -> No
     assert load_predictor(path).predictor.config.messages == "edge"
     with pytest.raises(ValueError, match="different config"):
         load_predictor(path, requested=WagConfig(**TINY_WAG))
+
+
+def test_a_gru_memory_cannot_grow_past_its_range_the_residual_update_can() -> None:
+    """Why the residual update exists: a GRU's next state mixes its memory with a tanh candidate, so
+    no input moves an entry beyond max(|h|, 1); the residual update starts as a copy of its anchor
+    and learns a shift of such an entry (3 -> 3.5) in a few hundred steps."""
+    from wag_plan.model.tgnn import NodeGru, ResidualNodeUpdate
+
+    torch.manual_seed(0)
+    memory = torch.full((64, 5, DIM), 3.0)
+    inputs = torch.randn(64, 5, 32) * 10
+    with torch.no_grad():
+        assert NodeGru(32, DIM)(inputs, memory).abs().max() <= 3.0
+    update = ResidualNodeUpdate(32, DIM, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(update(inputs, memory), memory)  # untrained: a copy
+        torch.testing.assert_close(update(inputs, memory, memory + 1), memory + 1)  # of its anchor
+    optimizer = torch.optim.Adam(update.parameters(), lr=1e-2)
+    for _ in range(300):
+        optimizer.zero_grad()
+        loss = (update(inputs, memory) - 3.5).square().mean()
+        loss.backward()
+        optimizer.step()
+    assert float(loss.detach()) < 1e-3
+
+
+def test_a_checkpoint_that_named_its_grus_loads(tmp_path: Path) -> None:
+    """Checkpoints from before --memory-update stored the GRUs as encoder.memory_gru and
+    future_predictor.predictor_gru; they load into the renamed modules unchanged."""
+    torch.manual_seed(0)
+    model = build_predictor(WagConfig(**TINY_WAG)).eval()
+    saved = checkpoint_dict(model, STATS, "somehash", epoch=1, val_loss=0.5)
+    renamed = {}
+    for key, value in saved["state_dict"].items():
+        key = key.replace("encoder.memory_update.", "encoder.memory_gru.")
+        renamed[key.replace("future_predictor.predictor_update.", "future_predictor.predictor_gru.")] = value
+    assert any(".memory_gru." in key for key in renamed) and any(".predictor_gru." in key for key in renamed)
+    del saved["config"]["memory_update"]
+    saved["state_dict"] = renamed
+    path = tmp_path / "old.pt"
+    save_torch_atomic(path, saved)
+    history = _history(2, horizon=4)
+    with torch.no_grad():
+        torch.testing.assert_close(load_predictor(path).predictor.rollout(*history).slots, model.rollout(*history).slots)
 
 
 def test_graph_none_refuses_graph_scored_masking() -> None:

@@ -23,14 +23,16 @@ from wag_plan.model.memory_predictor import DirectFuturePredictor, MemoryPredict
 from wag_plan.model.mlp import MlpPredictor
 from wag_plan.model.normalization import NormStats
 from wag_plan.model.rollout import LatentPredictor, LossParts, Rollout, WindowBatch
-from wag_plan.model.tgnn import EdgeMlpGnn, NeighbourMean, NodeGru, TemporalGnn, TransitionEncoder
+from wag_plan.model.tgnn import (EdgeMlpGnn, NeighbourMean, NodeGru, ResidualNodeUpdate, TemporalGnn,
+                                 TransitionEncoder)
 from wag_plan.model.wag import WagPredictor
 
 __all__ = [
     "BatchShard", "CJepaConfig", "CJepaPredictor", "CentralityMasker", "CompleteGraph", "DirectFuturePredictor",
     "Graph", "KnnGraph", "LatentPredictor", "LoadedPredictor", "LossParts", "MaskToken", "MemoryPredictor",
     "MlpConfig", "MlpPredictor",
-    "EdgeMlpGnn", "NeighbourMean", "NoMasker", "NodeGru", "NormStats", "PredictorConfig", "RandomMasker", "Rollout",
+    "EdgeMlpGnn", "NeighbourMean", "NoMasker", "NodeGru", "NormStats", "PredictorConfig", "RandomMasker",
+    "ResidualNodeUpdate", "Rollout",
     "TemporalDynamicsMasker", "TemporalGnn", "TransitionEncoder", "UniformIidGraph", "UniformSubsetGraph",
     "WagConfig", "WagPredictor", "WindowBatch", "build_predictor", "checkpoint_dict", "config_from_dict",
     "load_predictor",

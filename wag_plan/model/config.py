@@ -22,6 +22,7 @@ BeyondHorizon = Literal["memory", "slide"]
 AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
 MessageKind = Literal["node", "edge"]
+MemoryUpdate = Literal["gru", "residual"]
 Activation = Literal["gelu", "relu"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
@@ -31,6 +32,7 @@ BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 MESSAGE_KINDS: tuple[str, ...] = ("node", "edge")
+MEMORY_UPDATES: tuple[str, ...] = ("gru", "residual")
 ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
 
 # WagConfig fields that choose how the graph is built, not what weights the model has:
@@ -71,6 +73,9 @@ class WagConfig:
         features, then one nonlinearity: the paper's O(NKD + ND^2) layer) or
         "edge" (not in the paper: a nonlinear message of receiver and sender, as
         interaction networks compute, see tgnn.EdgeMlpGnn).
+      memory_update: how a memory node takes in what the TGNN gives it: "gru" (the paper's
+        per-node GRU) or "residual" (not in the paper: the node's token plus a learned change,
+        see tgnn.ResidualNodeUpdate).
       memory_predictor: memory-driven future predictor; off = a direct readout
         of every future frame from the last history memory.
       beyond_horizon: how a rollout longer than T_p goes on: "memory" keeps
@@ -101,10 +106,12 @@ class WagConfig:
     # "all": plus a fixed action -> every node edge (see graph.ActionToAllGraph for why).
     action_edges: ActionEdges = "graph"
     messages: MessageKind = "node"
+    memory_update: MemoryUpdate = "gru"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
         _check_choice("messages", self.messages, MESSAGE_KINDS)
+        _check_choice("memory_update", self.memory_update, MEMORY_UPDATES)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)

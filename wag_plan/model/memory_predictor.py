@@ -2,8 +2,8 @@
 
 Past the observed history there are no observations, so the graph is rebuilt
 on the memories themselves: G_hat_{t-1} = Gamma_K(H_{t-1}); the same TGNN as
-the encoder passes messages on it, and the predictor's own GRU evolves the
-memory: H_t = f_pred(G_hat_{t-1}, H_{t-1}).
+the encoder passes messages on it, and the predictor's own GRU (or residual
+update) evolves the memory: H_t = f_pred(G_hat_{t-1}, H_{t-1}).
 
 The action token of frame t - 1 (the block that leads to frame t) joins the
 memory nodes as the input-only node, exactly as it does in the encoder; it is
@@ -16,18 +16,18 @@ import torch
 from torch import Tensor, nn
 
 from wag_plan.model.graph import GraphConstructor
-from wag_plan.model.tgnn import MessagePassing, NodeGru
+from wag_plan.model.tgnn import MessagePassing, NodeUpdate
 
 
 class MemoryPredictor(nn.Module):
     """f_pred: rebuilds the graph on the memories at every future step and evolves them."""
 
     def __init__(self, graph_constructor: GraphConstructor, message_passing: MessagePassing,
-                 dim: int) -> None:
+                 predictor_update: NodeUpdate) -> None:
         super().__init__()
         self.graph_constructor = graph_constructor
         self.message_passing = message_passing  # shared with the TransitionEncoder (the paper's "same TGNN")
-        self.predictor_gru = NodeGru(message_passing.out_dim, dim)
+        self.predictor_update = predictor_update  # its own weights, not the encoder's (the paper's own GRU)
 
     def step(self, memory: Tensor, action_token: Tensor) -> Tensor:
         """memory: (batch, n_memory, dim) H_{t-1}; action_token: (batch, dim) of frame t - 1.
@@ -35,7 +35,7 @@ class MemoryPredictor(nn.Module):
         memory = memory.expand(action_token.shape[0], -1, -1)
         nodes = torch.cat([memory, action_token[:, None, :]], dim=1)
         graph = self.graph_constructor(nodes)
-        return self.predictor_gru(self.message_passing(nodes, graph, memory.shape[1]), memory)
+        return self.predictor_update(self.message_passing(nodes, graph, memory.shape[1]), memory)
 
     def forward(self, memory: Tensor, action_tokens: Tensor) -> Tensor:
         """memory: (batch, n_memory, dim) last history memory; action_tokens: (batch, steps, dim),

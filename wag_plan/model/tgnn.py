@@ -140,7 +140,8 @@ class NodeGru(nn.Module):
         for parameter in self.parameters():
             nn.init.uniform_(parameter, -bound, bound)
 
-    def forward(self, inputs: Tensor, memory: Tensor) -> Tensor:
+    def forward(self, inputs: Tensor, memory: Tensor, anchor: Tensor | None = None) -> Tensor:
+        """``anchor`` is unused: the GRU gates between the memory and its own candidate."""
         in_r, in_z, in_n = self.input_gates(inputs).chunk(3, dim=-1)
         h_r, h_z, h_n = self.hidden_gates(memory).chunk(3, dim=-1)
         reset = torch.sigmoid(in_r + h_r)
@@ -149,13 +150,57 @@ class NodeGru(nn.Module):
         return candidate + update * (memory - candidate)
 
 
-class TransitionEncoder(nn.Module):
-    """f_enc: H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) over the observed history (Eq. 4)."""
+class ResidualNodeUpdate(nn.Module):
+    """A memory node's next state as a token plus a learned change (not in the paper).
 
-    def __init__(self, message_passing: MessagePassing, dim: int, n_memory: int) -> None:
+    h' = anchor + W_out GELU(W_in u + W_mem LN(h)),   W_out initialised to zero
+    u: what the TGNN gives the node (batch, n_memory, input_dim); h: its memory (batch or 1,
+    n_memory, dim); anchor: the token the change is added to (batch or 1, n_memory, dim): the
+    memory itself past the history, the observed token inside it. -> (batch, n_memory, dim).
+
+    Why: a GRU's next state is a convex mix of its memory and a tanh candidate in [-1, 1], so
+    a memory entry beyond +-1 can only shrink towards that range; on the state tokens one entry
+    in ten of the block and agent lies beyond it (up to 6.5). To move the block by a few pixels
+    the GRU's candidate must rebuild the memory to that precision. Here, as in the MLP
+    baseline, the change is what is learned and an untrained node copies its anchor.
+    """
+
+    def __init__(self, input_dim: int, dim: int, width: int) -> None:
+        super().__init__()
+        self.input_weight = nn.Linear(input_dim, width)
+        self.memory_norm = nn.LayerNorm(dim)
+        self.memory_weight = nn.Linear(dim, width, bias=False)
+        self.change = nn.Linear(width, dim)
+        nn.init.zeros_(self.change.weight)
+        nn.init.zeros_(self.change.bias)
+
+    def forward(self, inputs: Tensor, memory: Tensor, anchor: Tensor | None = None) -> Tensor:
+        # Two matmuls added rather than one on the concatenation, so that a memory of batch 1 (a
+        # planner's shared history) is transformed once and broadcast over the candidates.
+        hidden = F.gelu(self.input_weight(inputs) + self.memory_weight(self.memory_norm(memory)))
+        return (memory if anchor is None else anchor) + self.change(hidden)
+
+
+NodeUpdate = NodeGru | ResidualNodeUpdate
+
+
+def build_node_update(kind: str, input_dim: int, dim: int, width: int) -> NodeUpdate:
+    """How memory nodes take in the TGNN's output: the paper's GRU or the residual update."""
+    if kind == "gru":
+        return NodeGru(input_dim, dim)
+    if kind == "residual":
+        return ResidualNodeUpdate(input_dim, dim, width)
+    raise ValueError(f"unknown memory update {kind!r}")
+
+
+class TransitionEncoder(nn.Module):
+    """f_enc: H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) over the observed history (Eq. 4), or with
+    ``memory_update="residual"`` H_t = S_t + change(TGNN(G_t^dagger), H_{t-1})."""
+
+    def __init__(self, message_passing: MessagePassing, memory_update: NodeUpdate, n_memory: int) -> None:
         super().__init__()
         self.message_passing = message_passing
-        self.memory_gru = NodeGru(message_passing.out_dim, dim)
+        self.memory_update = memory_update
         self.n_memory = n_memory
 
     def initial_memory(self, first_frame: Tensor) -> Tensor:
@@ -165,7 +210,10 @@ class TransitionEncoder(nn.Module):
     def step(self, memory: Tensor, frame: Tensor, graph: Graph) -> Tensor:
         """memory: (batch, n_memory, dim); frame: (batch, n_tokens, dim), masked slots already
         replaced; graph: the frame's graph. Returns the next memory (batch, n_memory, dim)."""
-        return self.memory_gru(self.message_passing(frame, graph, self.n_memory), memory)
+        # A residual update adds its change to the observed tokens: inside the history the memory
+        # follows the observations, and what it learns is what they do not show (e.g. velocity).
+        return self.memory_update(self.message_passing(frame, graph, self.n_memory), memory,
+                                  frame[:, : self.n_memory])
 
     def forward(self, frames: Sequence[Tensor], graphs: Sequence[Graph]) -> list[Tensor]:
         """frames: T_h tensors (batch_t, n_tokens, dim); graphs: the T_h - 1 graphs of frames[1:]

@@ -25,8 +25,20 @@ from wag_plan.model.masking import SINGLE_PROCESS, BatchShard, MaskToken, build_
 from wag_plan.model.memory_predictor import DirectFuturePredictor, MemoryPredictor
 from wag_plan.model.rollout import (LatentPredictor, LossParts, WindowBatch, check_window, future_loss,
                                     masked_state_loss)
-from wag_plan.model.tgnn import TransitionEncoder, build_message_passing
+from wag_plan.model.tgnn import NodeUpdate, TransitionEncoder, build_message_passing, build_node_update
 from wag_plan.model.tokens import FrameTokenizer
+
+
+# Checkpoints written before the memory update was a choice named the GRUs after themselves.
+_RENAMED = {"encoder.memory_gru.": "encoder.memory_update.",
+            "future_predictor.predictor_gru.": "future_predictor.predictor_update."}
+
+
+def _rename_gru_keys(state_dict: dict, prefix: str, *_: object) -> None:
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        for old, new in _RENAMED.items():
+            if key.startswith(prefix + old):
+                state_dict[prefix + new + key[len(prefix + old):]] = state_dict.pop(key)
 
 
 class WagPredictor(LatentPredictor):
@@ -42,15 +54,18 @@ class WagPredictor(LatentPredictor):
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
         message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages)
-        self.encoder = TransitionEncoder(message_passing, dim, self.n_memory)
+        def node_update() -> NodeUpdate:
+            return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width)
+        self.encoder = TransitionEncoder(message_passing, node_update(), self.n_memory)
         if c.memory_predictor:
             self.future_predictor: MemoryPredictor | DirectFuturePredictor = MemoryPredictor(
-                self.graph_constructor, message_passing, dim)
+                self.graph_constructor, message_passing, node_update())
         else:
             self.future_predictor = DirectFuturePredictor(dim, c.pred_len)
         self.masked_state_head = MaskedStateHead(dim, c.mlp_width)
         self.projection_head = ProjectionHead(dim, c.mlp_width)
         self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim)
+        self._register_load_state_dict_pre_hook(_rename_gru_keys)
 
     @property
     def max_chunk(self) -> int | None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
-                                   MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
+                                   MEMORY_UPDATES, MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
 from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
@@ -24,7 +24,8 @@ _SHARED_MODEL_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "fr
                        "lambda_futu": "lambda_futu", "proprio_loss_weight": "proprio_loss_weight"}
 _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "masking": "masking",
               "mask_scope": "mask_scope", "beyond_horizon": "beyond_horizon",
-              "action_edges": "action_edges", "messages": "messages"}
+              "action_edges": "action_edges", "messages": "messages",
+              "memory_update": "memory_update"}
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
 # The MLP has no masking and one loss: the masked-state flags do not apply to it.
@@ -113,6 +114,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--messages", choices=MESSAGE_KINDS,
                    help="wag only: node = the TGNN averages its neighbours' features (paper); edge = a "
                         "nonlinear message of receiver and sender on every edge (interaction networks)")
+    m.add_argument("--memory-update", choices=MEMORY_UPDATES,
+                   help="wag only: gru = each memory node's GRU (paper); residual = the node's token plus a "
+                        "learned change, so an untrained predictor copies the last frame")
     m.add_argument("--no-tgnn", action="store_true", help="wag only: ablate the temporal GNN")
     m.add_argument("--no-memory-predictor", action="store_true", help="wag only: ablate the memory predictor")
     m.add_argument("--depth", type=int, help="cjepa only")
