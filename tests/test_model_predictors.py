@@ -199,6 +199,7 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(messages="edge", graph="none", masking="random"), dict(messages="edge", graph="uniform-iid"),
      dict(memory_update="residual"), dict(memory_update="residual", messages="edge", action_edges="all", masking="none"),
      dict(memory_update="residual", tgnn=False, memory_predictor=False),
+     dict(token_norm="none"), dict(token_norm="none", memory_update="residual", messages="edge"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -366,3 +367,18 @@ def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp
     with pytest.raises(ValueError, match="different config"):
         load_predictor(path, requested=WagConfig(**{**TINY_WAG, "action_edges": "all" if cfg.action_edges != "all"
                                                      else "graph"}))
+
+
+def test_a_per_token_layernorm_drops_the_norm_token_norm_none_keeps_it() -> None:
+    """A token and its double sound the same through a LayerNorm'd TGNN; without it they do not
+    (on metric tokens the norm is the object's distance from its mean pose)."""
+    from wag_plan.model.graph import Graph
+    from wag_plan.model.tgnn import TemporalGnn
+
+    torch.manual_seed(0)
+    graph = Graph(torch.tensor([[[1], [0]]]), torch.ones(1, 2, 1))
+    nodes = torch.randn(1, 2, DIM)
+    with torch.no_grad():
+        for norm, same in (("layer", True), ("none", False)):
+            layer = TemporalGnn(DIM, 32, norm)
+            assert torch.allclose(layer(nodes, graph, 2), layer(2 * nodes, graph, 2), atol=1e-4) is same

@@ -15,6 +15,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal, Union
 
+from wag_plan.model.token_norm import TOKEN_NORMS, TokenNorm
+
 GraphKind = Literal["knn", "uniform-iid", "uniform-subset", "none"]
 MaskingKind = Literal["centrality", "temporal", "random", "none"]
 MaskScope = Literal["batch", "instance"]
@@ -76,6 +78,9 @@ class WagConfig:
       memory_update: how a memory node takes in what the TGNN gives it: "gru" (the paper's
         per-node GRU) or "residual" (not in the paper: the node's token plus a learned change,
         see tgnn.ResidualNodeUpdate).
+      token_norm: how the TGNN, the residual update and the heads normalise a token before their
+        first matmul: "layer" (a LayerNorm per token) or "none" (not in the paper: the tokens
+        are already standardised; see model.token_norm for what a per-token LayerNorm drops).
       memory_predictor: memory-driven future predictor; off = a direct readout
         of every future frame from the last history memory.
       beyond_horizon: how a rollout longer than T_p goes on: "memory" keeps
@@ -107,11 +112,13 @@ class WagConfig:
     action_edges: ActionEdges = "graph"
     messages: MessageKind = "node"
     memory_update: MemoryUpdate = "gru"
+    token_norm: TokenNorm = "layer"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
         _check_choice("messages", self.messages, MESSAGE_KINDS)
         _check_choice("memory_update", self.memory_update, MEMORY_UPDATES)
+        _check_choice("token_norm", self.token_norm, TOKEN_NORMS)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from wag_plan.model.graph import Graph
+from wag_plan.model.token_norm import build_token_norm
 
 
 class _LearnedMessagePassing(nn.Module):
@@ -29,10 +30,10 @@ class _LearnedMessagePassing(nn.Module):
 
     self_weight: nn.Linear
 
-    def __init__(self, dim: int, width: int) -> None:
+    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
         super().__init__()
         self.out_dim = width
-        self.norm = nn.LayerNorm(dim)
+        self.norm = build_token_norm(norm, dim)
 
     def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """normed: LN(nodes), (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
@@ -55,8 +56,8 @@ class TemporalGnn(_LearnedMessagePassing):
     out_i = GELU(W_self LN(x_i) + W_nbr a_i + b)
     """
 
-    def __init__(self, dim: int, width: int) -> None:
-        super().__init__(dim, width)
+    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
+        super().__init__(dim, width, norm)
         self.self_weight = nn.Linear(dim, width)
         self.neighbour_weight = nn.Linear(dim, width, bias=False)
 
@@ -79,8 +80,8 @@ class EdgeMlpGnn(_LearnedMessagePassing):
     more than the matmuls on a CPU).
     """
 
-    def __init__(self, dim: int, width: int) -> None:
-        super().__init__(dim, width)
+    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
+        super().__init__(dim, width, norm)
         self.receiver_weight = nn.Linear(dim, width)
         self.sender_weight = nn.Linear(dim, width, bias=False)
         self.self_weight = nn.Linear(dim, width)
@@ -114,11 +115,13 @@ class NeighbourMean(nn.Module):
 MessagePassing = TemporalGnn | EdgeMlpGnn | NeighbourMean
 
 
-def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node") -> MessagePassing:
-    """The TGNN (node-feature messages, or per-edge ones with ``messages="edge"``), or its ablation."""
+def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node",
+                          norm: str = "layer") -> MessagePassing:
+    """The TGNN (node-feature messages, or per-edge ones with ``messages="edge"``), or its ablation;
+    ``norm``: how it normalises the tokens it reads (``token_norm``)."""
     if not tgnn:
         return NeighbourMean(dim)
-    return EdgeMlpGnn(dim, width) if messages == "edge" else TemporalGnn(dim, width)
+    return EdgeMlpGnn(dim, width, norm) if messages == "edge" else TemporalGnn(dim, width, norm)
 
 
 class NodeGru(nn.Module):
@@ -165,10 +168,10 @@ class ResidualNodeUpdate(nn.Module):
     baseline, the change is what is learned and an untrained node copies its anchor.
     """
 
-    def __init__(self, input_dim: int, dim: int, width: int) -> None:
+    def __init__(self, input_dim: int, dim: int, width: int, norm: str = "layer") -> None:
         super().__init__()
         self.input_weight = nn.Linear(input_dim, width)
-        self.memory_norm = nn.LayerNorm(dim)
+        self.memory_norm = build_token_norm(norm, dim)
         self.memory_weight = nn.Linear(dim, width, bias=False)
         self.change = nn.Linear(width, dim)
         nn.init.zeros_(self.change.weight)
@@ -184,12 +187,12 @@ class ResidualNodeUpdate(nn.Module):
 NodeUpdate = NodeGru | ResidualNodeUpdate
 
 
-def build_node_update(kind: str, input_dim: int, dim: int, width: int) -> NodeUpdate:
+def build_node_update(kind: str, input_dim: int, dim: int, width: int, norm: str = "layer") -> NodeUpdate:
     """How memory nodes take in the TGNN's output: the paper's GRU or the residual update."""
     if kind == "gru":
         return NodeGru(input_dim, dim)
     if kind == "residual":
-        return ResidualNodeUpdate(input_dim, dim, width)
+        return ResidualNodeUpdate(input_dim, dim, width, norm)
     raise ValueError(f"unknown memory update {kind!r}")
 
 

@@ -53,18 +53,18 @@ class WagPredictor(LatentPredictor):
         self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges)
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
-        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages)
+        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.token_norm)
         def node_update() -> NodeUpdate:
-            return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width)
+            return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width, c.token_norm)
         self.encoder = TransitionEncoder(message_passing, node_update(), self.n_memory)
         if c.memory_predictor:
             self.future_predictor: MemoryPredictor | DirectFuturePredictor = MemoryPredictor(
                 self.graph_constructor, message_passing, node_update())
         else:
             self.future_predictor = DirectFuturePredictor(dim, c.pred_len)
-        self.masked_state_head = MaskedStateHead(dim, c.mlp_width)
-        self.projection_head = ProjectionHead(dim, c.mlp_width)
-        self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim)
+        self.masked_state_head = MaskedStateHead(dim, c.mlp_width, c.token_norm)
+        self.projection_head = ProjectionHead(dim, c.mlp_width, c.token_norm)
+        self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim, c.token_norm)
         self._register_load_state_dict_pre_hook(_rename_gru_keys)
 
     @property
