@@ -200,6 +200,7 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(memory_update="residual"), dict(memory_update="residual", messages="edge", action_edges="all", masking="none"),
      dict(memory_update="residual", tgnn=False, memory_predictor=False),
      dict(token_norm="none"), dict(token_norm="none", memory_update="residual", messages="edge"),
+     dict(edge_weights="one"), dict(edge_weights="one", memory_update="residual", action_edges="all", masking="none"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -382,3 +383,16 @@ def test_a_per_token_layernorm_drops_the_norm_token_norm_none_keeps_it() -> None
         for norm, same in (("layer", True), ("none", False)):
             layer = TemporalGnn(DIM, 32, norm)
             assert torch.allclose(layer(nodes, graph, 2), layer(2 * nodes, graph, 2), atol=1e-4) is same
+
+
+def test_unit_edge_weights_keep_the_neighbours_and_weigh_every_edge_one() -> None:
+    from wag_plan.model.graph import build_graph_constructor
+
+    nodes = torch.randn(3, 6, DIM)
+    cosine = build_graph_constructor("knn", 2, "all")(nodes)
+    unit = build_graph_constructor("knn", 2, "all", "one")(nodes)
+    assert torch.equal(unit.neighbours, cosine.neighbours)
+    assert not torch.equal(cosine.weights, torch.ones_like(cosine.weights))
+    assert torch.equal(unit.weights, torch.ones_like(unit.weights))
+    with pytest.raises(ValueError, match="edge_weights must be one of"):
+        WagConfig(edge_weights="dot")

@@ -25,6 +25,7 @@ AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
 MessageKind = Literal["node", "edge"]
 MemoryUpdate = Literal["gru", "residual"]
+EdgeWeights = Literal["cosine", "one"]
 Activation = Literal["gelu", "relu"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
@@ -35,11 +36,12 @@ ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 MESSAGE_KINDS: tuple[str, ...] = ("node", "edge")
 MEMORY_UPDATES: tuple[str, ...] = ("gru", "residual")
+EDGE_WEIGHTS: tuple[str, ...] = ("cosine", "one")
 ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
 
 # WagConfig fields that choose how the graph is built, not what weights the model has:
 # `train --init-from` may change them (e.g. fine-tune a K = 2 predictor with K = 5).
-GRAPH_FIELDS: tuple[str, ...] = ("graph", "k_neighbours", "action_edges")
+GRAPH_FIELDS: tuple[str, ...] = ("graph", "k_neighbours", "action_edges", "edge_weights")
 
 # Width of the paper's MLPs. WaG's default is 128 so that one planning call
 # (300 candidates x 5 steps, ~2.7 GFLOP at 128 against ~31 at 2048) fits in
@@ -78,6 +80,8 @@ class WagConfig:
       memory_update: how a memory node takes in what the TGNN gives it: "gru" (the paper's
         per-node GRU) or "residual" (not in the paper: the node's token plus a learned change,
         see tgnn.ResidualNodeUpdate).
+      edge_weights: how loud a neighbour is heard: "cosine" (the paper's w_ij = cos(x_i, x_j)) or
+        "one" (not in the paper: the graph picks who talks, see graph.UnitWeightGraph).
       token_norm: how the TGNN, the residual update and the heads normalise a token before their
         first matmul: "layer" (a LayerNorm per token) or "none" (not in the paper: the tokens
         are already standardised; see model.token_norm for what a per-token LayerNorm drops).
@@ -113,12 +117,14 @@ class WagConfig:
     messages: MessageKind = "node"
     memory_update: MemoryUpdate = "gru"
     token_norm: TokenNorm = "layer"
+    edge_weights: EdgeWeights = "cosine"
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
         _check_choice("messages", self.messages, MESSAGE_KINDS)
         _check_choice("memory_update", self.memory_update, MEMORY_UPDATES)
         _check_choice("token_norm", self.token_norm, TOKEN_NORMS)
+        _check_choice("edge_weights", self.edge_weights, EDGE_WEIGHTS)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)

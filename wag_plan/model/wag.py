@@ -50,7 +50,7 @@ class WagPredictor(LatentPredictor):
         dim = c.slot_dim
         self.n_memory = c.n_slots + 1  # slots + proprio; the action token keeps no memory
         self.tokenizer = FrameTokenizer(c.n_slots, dim, c.proprio_dim, c.action_dim)
-        self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges)
+        self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges, c.edge_weights)
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
         message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.token_norm)
