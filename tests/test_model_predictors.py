@@ -201,6 +201,7 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(memory_update="residual", tgnn=False, memory_predictor=False),
      dict(token_norm="none"), dict(token_norm="none", memory_update="residual", messages="edge"),
      dict(edge_weights="one"), dict(edge_weights="one", memory_update="residual", action_edges="all", masking="none"),
+     dict(slot_identity=True), dict(slot_identity=True, memory_update="residual", action_edges="all", masking="none"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -396,3 +397,20 @@ def test_unit_edge_weights_keep_the_neighbours_and_weigh_every_edge_one() -> Non
     assert torch.equal(unit.weights, torch.ones_like(unit.weights))
     with pytest.raises(ValueError, match="edge_weights must be one of"):
         WagConfig(edge_weights="dot")
+
+
+def test_slot_identity_tells_equal_slots_apart_and_is_taken_off_before_the_heads() -> None:
+    """Standardised pose tokens of different objects can coincide; with --slot-identity the nodes
+    differ, and a memory that is exactly its token reads back the slot it came from."""
+    torch.manual_seed(0)
+    model = WagPredictor(WagConfig(**TINY_WAG, slot_identity=True)).eval()
+    slots = torch.zeros(2, 4, DIM)
+    with torch.no_grad():
+        tokens = model._tokens(slots, torch.zeros(2, 4), torch.zeros(2, 10))
+        assert torch.cdist(tokens[0, :4], tokens[0, :4])[~torch.eye(4, dtype=torch.bool)].min() > 1.0
+        torch.testing.assert_close(model._slot_memories(tokens[:, :5]), slots)
+    plain = WagPredictor(WagConfig(**TINY_WAG)).eval()
+    assert plain.slot_identity is None
+    with torch.no_grad():
+        torch.testing.assert_close(plain._tokens(slots, torch.zeros(2, 4), torch.zeros(2, 10)),
+                                   plain.tokenizer(slots, torch.zeros(2, 4), torch.zeros(2, 10)))

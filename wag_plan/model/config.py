@@ -82,6 +82,12 @@ class WagConfig:
         see tgnn.ResidualNodeUpdate).
       edge_weights: how loud a neighbour is heard: "cosine" (the paper's w_ij = cos(x_i, x_j)) or
         "one" (not in the paper: the graph picks who talks, see graph.UnitWeightGraph).
+      slot_identity: add a learned vector per slot to its token before the graph and take it off
+        before the heads (not in the paper). Why: the slots are standardised per slot and feature,
+        which removes whatever is constant in a slot; on the state and pose tokens that is the
+        one-hot identity, leaving the block and the agent in the same feature columns, so the
+        TGNN's weights, shared by every node, cannot tell which object they update, and a
+        neighbour sum adds the two positions together.
       token_norm: how the TGNN, the residual update and the heads normalise a token before their
         first matmul: "layer" (a LayerNorm per token) or "none" (not in the paper: the tokens
         are already standardised; see model.token_norm for what a per-token LayerNorm drops).
@@ -118,6 +124,7 @@ class WagConfig:
     memory_update: MemoryUpdate = "gru"
     token_norm: TokenNorm = "layer"
     edge_weights: EdgeWeights = "cosine"
+    slot_identity: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)

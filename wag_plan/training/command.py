@@ -27,7 +27,7 @@ _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "mas
               "mask_scope": "mask_scope", "beyond_horizon": "beyond_horizon",
               "action_edges": "action_edges", "messages": "messages",
               "memory_update": "memory_update", "token_norm": "token_norm",
-              "edge_weights": "edge_weights"}
+              "edge_weights": "edge_weights", "slot_identity": "slot_identity"}
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
 # The MLP has no masking and one loss: the masked-state flags do not apply to it.
@@ -125,6 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--token-norm", choices=TOKEN_NORMS,
                    help="wag only: layer = a LayerNorm per token before each block (paper); none = the "
                         "standardised tokens as they are (a per-token LayerNorm drops a token's norm)")
+    m.add_argument("--slot-identity", action="store_true", default=None,
+                   help="wag only: a learned vector per slot added to its token (the standardised slots "
+                        "lose their identity: on pose tokens the block and the agent share feature columns)")
     m.add_argument("--no-tgnn", action="store_true", help="wag only: ablate the temporal GNN")
     m.add_argument("--no-memory-predictor", action="store_true", help="wag only: ablate the memory predictor")
     m.add_argument("--depth", type=int, help="cjepa only")
