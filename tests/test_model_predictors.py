@@ -202,6 +202,7 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(token_norm="none"), dict(token_norm="none", memory_update="residual", messages="edge"),
      dict(edge_weights="one"), dict(edge_weights="one", memory_update="residual", action_edges="all", masking="none"),
      dict(slot_identity=True), dict(slot_identity=True, memory_update="residual", action_edges="all", masking="none"),
+     dict(messages="typed"), dict(messages="typed", memory_update="residual", action_edges="all", masking="none"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
 
@@ -414,3 +415,26 @@ def test_slot_identity_tells_equal_slots_apart_and_is_taken_off_before_the_heads
     with torch.no_grad():
         torch.testing.assert_close(plain._tokens(slots, torch.zeros(2, 4), torch.zeros(2, 10)),
                                    plain.tokenizer(slots, torch.zeros(2, 4), torch.zeros(2, 10)))
+
+
+def test_typed_messages_weigh_each_sender_with_its_own_matrix() -> None:
+    """TypedGnn against a dense sum: node i hears sum_j A_ij W_j LN(x_j) / K, and its own token through
+    its own W_self,i; swapping two senders' tokens changes what a receiver hears (TemporalGnn's
+    shared W_nbr would not notice with equal edge weights)."""
+    from wag_plan.model.graph import Graph
+    from wag_plan.model.tgnn import TypedGnn
+
+    torch.manual_seed(0)
+    layer = TypedGnn(DIM, 32, 6)
+    nodes = torch.randn(2, 6, DIM)
+    neighbours = torch.tensor([[1, 2], [0, 3], [3, 5], [2, 4], [0, 5], [1, 2]]).expand(2, -1, -1)
+    graph = Graph(neighbours, torch.ones(2, 6, 2))
+    with torch.no_grad():
+        normed = layer.norm(nodes)
+        dense = sum(graph.adjacency()[:, :5, j, None] * (normed[:, j] @ layer.sender_weights[j])[:, None]
+                    for j in range(6)) / 2
+        torch.testing.assert_close(layer.messages(nodes, graph, 5), dense)
+        own = torch.stack([normed[:, i] @ layer.self_weights[i] + layer.self_bias[i] for i in range(5)], dim=1)
+        torch.testing.assert_close(layer(nodes, graph, 5), torch.nn.functional.gelu(own + dense))
+        swapped = nodes[:, [0, 1, 3, 2, 4, 5]]  # node 2 and 3 trade tokens; node 0 hears 1 and 2
+        assert not torch.allclose(layer.messages(swapped, graph, 1), layer.messages(nodes, graph, 1))

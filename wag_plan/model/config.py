@@ -23,7 +23,7 @@ MaskScope = Literal["batch", "instance"]
 BeyondHorizon = Literal["memory", "slide"]
 AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
-MessageKind = Literal["node", "edge"]
+MessageKind = Literal["node", "edge", "typed"]
 MemoryUpdate = Literal["gru", "residual"]
 EdgeWeights = Literal["cosine", "one"]
 Activation = Literal["gelu", "relu"]
@@ -34,7 +34,7 @@ MASK_SCOPES: tuple[str, ...] = ("batch", "instance")
 BEYOND_HORIZON: tuple[str, ...] = ("memory", "slide")
 ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
-MESSAGE_KINDS: tuple[str, ...] = ("node", "edge")
+MESSAGE_KINDS: tuple[str, ...] = ("node", "edge", "typed")
 MEMORY_UPDATES: tuple[str, ...] = ("gru", "residual")
 EDGE_WEIGHTS: tuple[str, ...] = ("cosine", "one")
 ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
@@ -76,7 +76,8 @@ class WagConfig:
       messages: what the TGNN averages over a node's neighbours: "node" (their
         features, then one nonlinearity: the paper's O(NKD + ND^2) layer) or
         "edge" (not in the paper: a nonlinear message of receiver and sender, as
-        interaction networks compute, see tgnn.EdgeMlpGnn).
+        interaction networks compute, see tgnn.EdgeMlpGnn) or "typed" (not in the paper: each
+        token's own sender and receiver weights, see tgnn.TypedGnn).
       memory_update: how a memory node takes in what the TGNN gives it: "gru" (the paper's
         per-node GRU) or "residual" (not in the paper: the node's token plus a learned change,
         see tgnn.ResidualNodeUpdate).
@@ -150,9 +151,9 @@ class WagConfig:
         if self.graph == "none" and self.masking in ("centrality", "temporal"):
             raise ValueError(f"masking={self.masking!r} scores nodes on the latent graph, but graph='none' "
                              "has none; use masking='random' or 'none' for the w/o-graph ablation")
-        if self.messages == "edge" and not self.tgnn:
-            raise ValueError("messages='edge' chooses the TGNN's messages, but tgnn=False ablates the TGNN; "
-                             "drop one of --messages edge and --no-tgnn")
+        if self.messages != "node" and not self.tgnn:
+            raise ValueError(f"messages={self.messages!r} chooses the TGNN's messages, but tgnn=False ablates the TGNN; "
+                             f"drop one of --messages {self.messages} and --no-tgnn")
         if min(self.lambda_mask, self.lambda_futu, self.proprio_loss_weight) < 0:
             raise ValueError("loss weights must be >= 0")
 

@@ -98,6 +98,39 @@ class EdgeMlpGnn(_LearnedMessagePassing):
         return self.message_weight(weighted / graph.n_neighbours)
 
 
+class TypedGnn(_LearnedMessagePassing):
+    """Message passing whose weights depend on which token sends and which receives (not in the paper).
+
+    a_i = (1/|N(i)|) sum_{j in N(i)} w_ij W_j LN(x_j)      (W_j: sender j's own matrix)
+    out_i = GELU(W_self,i LN(x_i) + a_i)                    (W_self,i: receiver i's own matrix)
+    The tokens of a step come in a fixed order (background, goal zone, block, agent, proprio,
+    action), so a token's index is its type, as a relation is in R-GCN. TemporalGnn applies one
+    W_nbr to the neighbours' mean: what the block hears of the agent's position and of the
+    action is summed into the same features before any nonlinearity, and one W_self serves every
+    node, so it cannot tell the block from the agent when their tokens share feature columns
+    (the pose tokens do). Here, with every node a neighbour, out_i is the first layer of an MLP
+    over the concatenated tokens, the MLP baseline's form; the graph chooses which of its inputs
+    each node reads. As cheap as TemporalGnn: one (dim x width) matmul per node.
+    """
+
+    def __init__(self, dim: int, width: int, n_nodes: int, norm: str = "layer") -> None:
+        super().__init__(dim, width, norm)
+        bound = dim ** -0.5  # nn.Linear's default init, per matrix
+        self.self_weights = nn.Parameter(torch.empty(n_nodes, dim, width).uniform_(-bound, bound))
+        self.self_bias = nn.Parameter(torch.empty(n_nodes, width).uniform_(-bound, bound))
+        self.sender_weights = nn.Parameter(torch.empty(n_nodes, dim, width).uniform_(-bound, bound))
+
+    def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        sent = torch.einsum("bnd,ndw->bnw", normed, self.sender_weights)  # what each token says, (batch, n_nodes, width)
+        adjacency = graph.adjacency()[..., :n_receivers, :]
+        return adjacency @ sent / graph.n_neighbours
+
+    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
+        normed = self.norm(nodes)
+        own = torch.einsum("bnd,ndw->bnw", normed[..., :n_receivers, :], self.self_weights[:n_receivers])
+        return F.gelu(own + self.self_bias[:n_receivers] + self._heard(normed, graph, n_receivers))
+
+
 class NeighbourMean(nn.Module):
     """Ablation "w/o TGNN": no learned message passing, only the parameter-free
     cosine-weighted neighbour mean added to a node's own features, so the
@@ -112,16 +145,20 @@ class NeighbourMean(nn.Module):
         return nodes[..., :n_receivers, :] + adjacency @ nodes / graph.n_neighbours
 
 
-MessagePassing = TemporalGnn | EdgeMlpGnn | NeighbourMean
+MessagePassing = TemporalGnn | EdgeMlpGnn | TypedGnn | NeighbourMean
 
 
 def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node",
-                          norm: str = "layer") -> MessagePassing:
-    """The TGNN (node-feature messages, or per-edge ones with ``messages="edge"``), or its ablation;
-    ``norm``: how it normalises the tokens it reads (``token_norm``)."""
+                          norm: str = "layer", n_nodes: int = 6) -> MessagePassing:
+    """The TGNN (node-feature messages, per-edge ones with ``messages="edge"``, per-token weights with
+    ``"typed"``), or its ablation; ``norm``: how it normalises the tokens it reads (``token_norm``)."""
     if not tgnn:
         return NeighbourMean(dim)
-    return EdgeMlpGnn(dim, width, norm) if messages == "edge" else TemporalGnn(dim, width, norm)
+    if messages == "edge":
+        return EdgeMlpGnn(dim, width, norm)
+    if messages == "typed":
+        return TypedGnn(dim, width, n_nodes, norm)
+    return TemporalGnn(dim, width, norm)
 
 
 class NodeGru(nn.Module):

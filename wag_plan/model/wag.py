@@ -53,7 +53,7 @@ class WagPredictor(LatentPredictor):
         self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges, c.edge_weights)
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
-        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.token_norm)
+        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.token_norm, c.n_tokens)
         def node_update() -> NodeUpdate:
             return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width, c.token_norm)
         self.encoder = TransitionEncoder(message_passing, node_update(), self.n_memory)

@@ -115,7 +115,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "all = plus an action -> every node edge")
     m.add_argument("--messages", choices=MESSAGE_KINDS,
                    help="wag only: node = the TGNN averages its neighbours' features (paper); edge = a "
-                        "nonlinear message of receiver and sender on every edge (interaction networks)")
+                        "nonlinear message of receiver and sender on every edge (interaction networks); typed = "
+                        "each token's own sender and receiver weights")
     m.add_argument("--memory-update", choices=MEMORY_UPDATES,
                    help="wag only: gru = each memory node's GRU (paper); residual = the node's token plus a "
                         "learned change (zero at the start: an untrained node copies its token)")
