@@ -199,9 +199,6 @@ ABLATIONS = [dict(graph=g) for g in ("knn", "uniform-iid", "uniform-subset")] + 
      dict(messages="edge", graph="none", masking="random"), dict(messages="edge", graph="uniform-iid"),
      dict(memory_update="residual"), dict(memory_update="residual", messages="edge", action_edges="all", masking="none"),
      dict(memory_update="residual", tgnn=False, memory_predictor=False),
-     dict(token_norm="none"), dict(token_norm="none", memory_update="residual", messages="edge"),
-     dict(edge_weights="one"), dict(edge_weights="one", memory_update="residual", action_edges="all", masking="none"),
-     dict(slot_identity=True), dict(slot_identity=True, memory_update="residual", action_edges="all", masking="none"),
      dict(messages="typed"), dict(messages="typed", memory_update="residual", action_edges="all", masking="none"),
      dict(tgnn=False, memory_predictor=False, graph="uniform-subset", masking="temporal", mask_scope="instance")]
 
@@ -370,51 +367,6 @@ def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp
     with pytest.raises(ValueError, match="different config"):
         load_predictor(path, requested=WagConfig(**{**TINY_WAG, "action_edges": "all" if cfg.action_edges != "all"
                                                      else "graph"}))
-
-
-def test_a_per_token_layernorm_drops_the_norm_token_norm_none_keeps_it() -> None:
-    """A token and its double sound the same through a LayerNorm'd TGNN; without it they do not
-    (on metric tokens the norm is the object's distance from its mean pose)."""
-    from wag_plan.model.graph import Graph
-    from wag_plan.model.tgnn import TemporalGnn
-
-    torch.manual_seed(0)
-    graph = Graph(torch.tensor([[[1], [0]]]), torch.ones(1, 2, 1))
-    nodes = torch.randn(1, 2, DIM)
-    with torch.no_grad():
-        for norm, same in (("layer", True), ("none", False)):
-            layer = TemporalGnn(DIM, 32, norm)
-            assert torch.allclose(layer(nodes, graph, 2), layer(2 * nodes, graph, 2), atol=1e-4) is same
-
-
-def test_unit_edge_weights_keep_the_neighbours_and_weigh_every_edge_one() -> None:
-    from wag_plan.model.graph import build_graph_constructor
-
-    nodes = torch.randn(3, 6, DIM)
-    cosine = build_graph_constructor("knn", 2, "all")(nodes)
-    unit = build_graph_constructor("knn", 2, "all", "one")(nodes)
-    assert torch.equal(unit.neighbours, cosine.neighbours)
-    assert not torch.equal(cosine.weights, torch.ones_like(cosine.weights))
-    assert torch.equal(unit.weights, torch.ones_like(unit.weights))
-    with pytest.raises(ValueError, match="edge_weights must be one of"):
-        WagConfig(edge_weights="dot")
-
-
-def test_slot_identity_tells_equal_slots_apart_and_is_taken_off_before_the_heads() -> None:
-    """Standardised pose tokens of different objects can coincide; with --slot-identity the nodes
-    differ, and a memory that is exactly its token reads back the slot it came from."""
-    torch.manual_seed(0)
-    model = WagPredictor(WagConfig(**TINY_WAG, slot_identity=True)).eval()
-    slots = torch.zeros(2, 4, DIM)
-    with torch.no_grad():
-        tokens = model._tokens(slots, torch.zeros(2, 4), torch.zeros(2, 10))
-        assert torch.cdist(tokens[0, :4], tokens[0, :4])[~torch.eye(4, dtype=torch.bool)].min() > 1.0
-        torch.testing.assert_close(model._slot_memories(tokens[:, :5]), slots)
-    plain = WagPredictor(WagConfig(**TINY_WAG)).eval()
-    assert plain.slot_identity is None
-    with torch.no_grad():
-        torch.testing.assert_close(plain._tokens(slots, torch.zeros(2, 4), torch.zeros(2, 10)),
-                                   plain.tokenizer(slots, torch.zeros(2, 4), torch.zeros(2, 10)))
 
 
 def test_typed_messages_weigh_each_sender_with_its_own_matrix() -> None:

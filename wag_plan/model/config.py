@@ -15,8 +15,6 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal, Union
 
-from wag_plan.model.token_norm import TOKEN_NORMS, TokenNorm
-
 GraphKind = Literal["knn", "uniform-iid", "uniform-subset", "none"]
 MaskingKind = Literal["centrality", "temporal", "random", "none"]
 MaskScope = Literal["batch", "instance"]
@@ -25,7 +23,6 @@ AttentionKind = Literal["full", "causal"]
 ActionEdges = Literal["graph", "all"]
 MessageKind = Literal["node", "edge", "typed"]
 MemoryUpdate = Literal["gru", "residual"]
-EdgeWeights = Literal["cosine", "one"]
 Activation = Literal["gelu", "relu"]
 
 GRAPH_KINDS: tuple[str, ...] = ("knn", "uniform-iid", "uniform-subset", "none")
@@ -36,12 +33,11 @@ ATTENTION_KINDS: tuple[str, ...] = ("full", "causal")
 ACTION_EDGES: tuple[str, ...] = ("graph", "all")
 MESSAGE_KINDS: tuple[str, ...] = ("node", "edge", "typed")
 MEMORY_UPDATES: tuple[str, ...] = ("gru", "residual")
-EDGE_WEIGHTS: tuple[str, ...] = ("cosine", "one")
 ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
 
 # WagConfig fields that choose how the graph is built, not what weights the model has:
 # `train --init-from` may change them (e.g. fine-tune a K = 2 predictor with K = 5).
-GRAPH_FIELDS: tuple[str, ...] = ("graph", "k_neighbours", "action_edges", "edge_weights")
+GRAPH_FIELDS: tuple[str, ...] = ("graph", "k_neighbours", "action_edges")
 
 # Width of the paper's MLPs. WaG's default is 128 so that one planning call
 # (300 candidates x 5 steps, ~2.7 GFLOP at 128 against ~31 at 2048) fits in
@@ -81,17 +77,6 @@ class WagConfig:
       memory_update: how a memory node takes in what the TGNN gives it: "gru" (the paper's
         per-node GRU) or "residual" (not in the paper: the node's token plus a learned change,
         see tgnn.ResidualNodeUpdate).
-      edge_weights: how loud a neighbour is heard: "cosine" (the paper's w_ij = cos(x_i, x_j)) or
-        "one" (not in the paper: the graph picks who talks, see graph.UnitWeightGraph).
-      slot_identity: add a learned vector per slot to its token before the graph and take it off
-        before the heads (not in the paper). Why: the slots are standardised per slot and feature,
-        which removes whatever is constant in a slot; on the state and pose tokens that is the
-        one-hot identity, leaving the block and the agent in the same feature columns, so the
-        TGNN's weights, shared by every node, cannot tell which object they update, and a
-        neighbour sum adds the two positions together.
-      token_norm: how the TGNN, the residual update and the heads normalise a token before their
-        first matmul: "layer" (a LayerNorm per token) or "none" (not in the paper: the tokens
-        are already standardised; see model.token_norm for what a per-token LayerNorm drops).
       memory_predictor: memory-driven future predictor; off = a direct readout
         of every future frame from the last history memory.
       beyond_horizon: how a rollout longer than T_p goes on: "memory" keeps
@@ -123,16 +108,11 @@ class WagConfig:
     action_edges: ActionEdges = "graph"
     messages: MessageKind = "node"
     memory_update: MemoryUpdate = "gru"
-    token_norm: TokenNorm = "layer"
-    edge_weights: EdgeWeights = "cosine"
-    slot_identity: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("graph", self.graph, GRAPH_KINDS)
         _check_choice("messages", self.messages, MESSAGE_KINDS)
         _check_choice("memory_update", self.memory_update, MEMORY_UPDATES)
-        _check_choice("token_norm", self.token_norm, TOKEN_NORMS)
-        _check_choice("edge_weights", self.edge_weights, EDGE_WEIGHTS)
         _check_choice("masking", self.masking, MASKING_KINDS)
         _check_choice("mask_scope", self.mask_scope, MASK_SCOPES)
         _check_choice("beyond_horizon", self.beyond_horizon, BEYOND_HORIZON)

@@ -149,7 +149,7 @@ class ActionToAllGraph:
     the other nodes are untouched. Not for graphs over slots alone (no action node there).
     """
 
-    def __init__(self, base: KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph | UnitWeightGraph) -> None:
+    def __init__(self, base: KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph) -> None:
         self.base = base
 
     def __call__(self, nodes: Tensor) -> Graph:
@@ -160,31 +160,11 @@ class ActionToAllGraph:
         return Graph(torch.cat([graph.neighbours, action], -1), torch.cat([graph.weights, ones], -1))
 
 
-class UnitWeightGraph:
-    """Another constructor's neighbours, every edge weighted 1 (not in the paper).
-
-    Why: the cosine weight scales what a node hears by how alike the two tokens are, so the same
-    neighbour is heard louder or softer, or with its sign flipped, as the objects move. On the
-    state tokens every object's pose lies in the same feature columns, so cos(block, agent)
-    runs from about -0.5 to 1 with their positions, and the block hears the agent's position
-    multiplied by a factor that depends on that position. Here the graph only chooses who talks.
-    """
-
-    def __init__(self, base: KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph) -> None:
-        self.base = base
-
-    def __call__(self, nodes: Tensor) -> Graph:
-        graph = self.base(nodes)
-        return Graph(graph.neighbours, torch.ones_like(graph.weights))
+GraphConstructor = KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph | ActionToAllGraph
 
 
-GraphConstructor = (KnnGraph | UniformIidGraph | UniformSubsetGraph | CompleteGraph | UnitWeightGraph
-                    | ActionToAllGraph)
-
-
-def build_graph_constructor(kind: str, k: int, action_edges: str = "graph",
-                            edge_weights: str = "cosine") -> GraphConstructor:
-    """The constructor named by ``WagConfig.graph`` (and ``.action_edges``, ``.edge_weights``)."""
+def build_graph_constructor(kind: str, k: int, action_edges: str = "graph") -> GraphConstructor:
+    """The constructor named by ``WagConfig.graph`` (and ``WagConfig.action_edges``)."""
     if kind == "knn":
         base: GraphConstructor = KnnGraph(k)
     elif kind == "uniform-iid":
@@ -195,10 +175,6 @@ def build_graph_constructor(kind: str, k: int, action_edges: str = "graph",
         base = CompleteGraph()
     else:
         raise ValueError(f"unknown graph kind {kind!r}")
-    if edge_weights == "one":
-        base = UnitWeightGraph(base)
-    elif edge_weights != "cosine":
-        raise ValueError(f"unknown edge weights {edge_weights!r}")
     if action_edges == "graph":
         return base
     if action_edges == "all":

@@ -15,15 +15,13 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from wag_plan.model.token_norm import build_token_norm
-
 
 class ResidualMlp(nn.Module):
     """x + MLP(LN(x)): starts near the identity, i.e. near "the memory is the state"."""
 
-    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
+    def __init__(self, dim: int, width: int) -> None:
         super().__init__()
-        self.norm = build_token_norm(norm, dim)
+        self.norm = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, width), nn.GELU(), nn.Linear(width, dim))
 
     def forward(self, x: Tensor) -> Tensor:
@@ -41,9 +39,9 @@ class ProjectionHead(ResidualMlp):
 class ProprioHead(nn.Module):
     """Proprio memory (..., dim) -> predicted z-scored proprio (..., proprio_dim)."""
 
-    def __init__(self, dim: int, width: int, proprio_dim: int, norm: str = "layer") -> None:
+    def __init__(self, dim: int, width: int, proprio_dim: int) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(build_token_norm(norm, dim), nn.Linear(dim, width), nn.GELU(), nn.Linear(width, proprio_dim))
+        self.mlp = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, width), nn.GELU(), nn.Linear(width, proprio_dim))
 
     def forward(self, memory: Tensor) -> Tensor:
         return self.mlp(memory)

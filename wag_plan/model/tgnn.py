@@ -17,7 +17,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from wag_plan.model.graph import Graph
-from wag_plan.model.token_norm import build_token_norm
 
 
 class _LearnedMessagePassing(nn.Module):
@@ -30,10 +29,10 @@ class _LearnedMessagePassing(nn.Module):
 
     self_weight: nn.Linear
 
-    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
+    def __init__(self, dim: int, width: int) -> None:
         super().__init__()
         self.out_dim = width
-        self.norm = build_token_norm(norm, dim)
+        self.norm = nn.LayerNorm(dim)
 
     def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """normed: LN(nodes), (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
@@ -56,8 +55,8 @@ class TemporalGnn(_LearnedMessagePassing):
     out_i = GELU(W_self LN(x_i) + W_nbr a_i + b)
     """
 
-    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
-        super().__init__(dim, width, norm)
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__(dim, width)
         self.self_weight = nn.Linear(dim, width)
         self.neighbour_weight = nn.Linear(dim, width, bias=False)
 
@@ -80,8 +79,8 @@ class EdgeMlpGnn(_LearnedMessagePassing):
     more than the matmuls on a CPU).
     """
 
-    def __init__(self, dim: int, width: int, norm: str = "layer") -> None:
-        super().__init__(dim, width, norm)
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__(dim, width)
         self.receiver_weight = nn.Linear(dim, width)
         self.sender_weight = nn.Linear(dim, width, bias=False)
         self.self_weight = nn.Linear(dim, width)
@@ -113,8 +112,8 @@ class TypedGnn(_LearnedMessagePassing):
     each node reads. As cheap as TemporalGnn: one (dim x width) matmul per node.
     """
 
-    def __init__(self, dim: int, width: int, n_nodes: int, norm: str = "layer") -> None:
-        super().__init__(dim, width, norm)
+    def __init__(self, dim: int, width: int, n_nodes: int) -> None:
+        super().__init__(dim, width)
         bound = dim ** -0.5  # nn.Linear's default init, per matrix
         self.self_weights = nn.Parameter(torch.empty(n_nodes, dim, width).uniform_(-bound, bound))
         self.self_bias = nn.Parameter(torch.empty(n_nodes, width).uniform_(-bound, bound))
@@ -149,16 +148,16 @@ MessagePassing = TemporalGnn | EdgeMlpGnn | TypedGnn | NeighbourMean
 
 
 def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node",
-                          norm: str = "layer", n_nodes: int = 6) -> MessagePassing:
+                          n_nodes: int = 6) -> MessagePassing:
     """The TGNN (node-feature messages, per-edge ones with ``messages="edge"``, per-token weights with
-    ``"typed"``), or its ablation; ``norm``: how it normalises the tokens it reads (``token_norm``)."""
+    ``"typed"`` for ``n_nodes`` tokens a step), or its ablation."""
     if not tgnn:
         return NeighbourMean(dim)
     if messages == "edge":
-        return EdgeMlpGnn(dim, width, norm)
+        return EdgeMlpGnn(dim, width)
     if messages == "typed":
-        return TypedGnn(dim, width, n_nodes, norm)
-    return TemporalGnn(dim, width, norm)
+        return TypedGnn(dim, width, n_nodes)
+    return TemporalGnn(dim, width)
 
 
 class NodeGru(nn.Module):
@@ -205,10 +204,10 @@ class ResidualNodeUpdate(nn.Module):
     baseline, the change is what is learned and an untrained node copies its anchor.
     """
 
-    def __init__(self, input_dim: int, dim: int, width: int, norm: str = "layer") -> None:
+    def __init__(self, input_dim: int, dim: int, width: int) -> None:
         super().__init__()
         self.input_weight = nn.Linear(input_dim, width)
-        self.memory_norm = build_token_norm(norm, dim)
+        self.memory_norm = nn.LayerNorm(dim)
         self.memory_weight = nn.Linear(dim, width, bias=False)
         self.change = nn.Linear(width, dim)
         nn.init.zeros_(self.change.weight)
@@ -224,12 +223,12 @@ class ResidualNodeUpdate(nn.Module):
 NodeUpdate = NodeGru | ResidualNodeUpdate
 
 
-def build_node_update(kind: str, input_dim: int, dim: int, width: int, norm: str = "layer") -> NodeUpdate:
+def build_node_update(kind: str, input_dim: int, dim: int, width: int) -> NodeUpdate:
     """How memory nodes take in the TGNN's output: the paper's GRU or the residual update."""
     if kind == "gru":
         return NodeGru(input_dim, dim)
     if kind == "residual":
-        return ResidualNodeUpdate(input_dim, dim, width, norm)
+        return ResidualNodeUpdate(input_dim, dim, width)
     raise ValueError(f"unknown memory update {kind!r}")
 
 

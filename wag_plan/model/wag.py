@@ -16,7 +16,7 @@ At inference nothing is masked and step 5 is skipped.
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from wag_plan.model.config import WagConfig
 from wag_plan.model.graph import build_graph_constructor
@@ -50,23 +50,21 @@ class WagPredictor(LatentPredictor):
         dim = c.slot_dim
         self.n_memory = c.n_slots + 1  # slots + proprio; the action token keeps no memory
         self.tokenizer = FrameTokenizer(c.n_slots, dim, c.proprio_dim, c.action_dim)
-        self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges, c.edge_weights)
+        self.graph_constructor = build_graph_constructor(c.graph, c.k_neighbours, c.action_edges)
         self.masker = build_masker(c.masking, c.n_slots, c.mask_budget, c.mask_scope)
         self.mask_token = MaskToken(dim)
-        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.token_norm, c.n_tokens)
+        message_passing = build_message_passing(c.tgnn, dim, c.mlp_width, c.messages, c.n_tokens)
         def node_update() -> NodeUpdate:
-            return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width, c.token_norm)
+            return build_node_update(c.memory_update, message_passing.out_dim, dim, c.mlp_width)
         self.encoder = TransitionEncoder(message_passing, node_update(), self.n_memory)
         if c.memory_predictor:
             self.future_predictor: MemoryPredictor | DirectFuturePredictor = MemoryPredictor(
                 self.graph_constructor, message_passing, node_update())
         else:
             self.future_predictor = DirectFuturePredictor(dim, c.pred_len)
-        self.masked_state_head = MaskedStateHead(dim, c.mlp_width, c.token_norm)
-        self.projection_head = ProjectionHead(dim, c.mlp_width, c.token_norm)
-        self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim, c.token_norm)
-        # Created last, so that without it a seed draws the weights it always drew.
-        self.slot_identity = nn.Parameter(torch.randn(c.n_slots, dim)) if c.slot_identity else None
+        self.masked_state_head = MaskedStateHead(dim, c.mlp_width)
+        self.projection_head = ProjectionHead(dim, c.mlp_width)
+        self.proprio_head = ProprioHead(dim, c.proprio_head_width, c.proprio_dim)
         self._register_load_state_dict_pre_hook(_rename_gru_keys)
 
     @property
@@ -82,23 +80,10 @@ class WagPredictor(LatentPredictor):
         # (one chunk of T_p either way; the same memories, up to float rounding of batch shapes).
         return self.config.masking == "none" and self.config.graph in ("knn", "none")
 
-    def _tokens(self, slots: Tensor, proprio: Tensor, actions: Tensor) -> Tensor:
-        """The tokenizer's tokens, each slot plus its learned identity when ``slot_identity`` is on."""
-        tokens = self.tokenizer(slots, proprio, actions)
-        if self.slot_identity is None:
-            return tokens
-        n_slots = self.config.n_slots
-        return torch.cat([tokens[..., :n_slots, :] + self.slot_identity, tokens[..., n_slots:, :]], dim=-2)
-
-    def _slot_memories(self, memories: Tensor) -> Tensor:
-        """(..., n_memory, dim) -> the slot nodes' memories, their identity taken off: (..., n_slots, dim)."""
-        slots = memories[..., : self.config.n_slots, :]
-        return slots if self.slot_identity is None else slots - self.slot_identity
-
     def read_out(self, memories: Tensor) -> tuple[Tensor, Tensor]:
         """memories: (batch, steps, n_memory, dim) -> slots (batch, steps, n_slots, dim), proprio (batch, steps, 4)."""
         n_slots = self.config.n_slots
-        return self.projection_head(self._slot_memories(memories)), self.proprio_head(memories[..., n_slots, :])
+        return self.projection_head(memories[..., :n_slots, :]), self.proprio_head(memories[..., n_slots, :])
 
     def _future(self, last_memory: Tensor, next_actions: Tensor, final_only: bool = False) -> tuple[Tensor, Tensor]:
         """next_actions: (batch, steps, 10), block k leads to future frame k."""
@@ -113,7 +98,7 @@ class WagPredictor(LatentPredictor):
             # Frames before the last keep the history's batch (1 when shared); the last
             # frame's action token is candidate block 0, so it has the candidates' batch.
             action = history_actions[:, t] if t < history_len - 1 else next_actions[:, 0]
-            frames.append(self._tokens(history_slots[:, t], history_proprio[:, t], action))
+            frames.append(self.tokenizer(history_slots[:, t], history_proprio[:, t], action))
         memories = self.encoder(frames, [self.graph_constructor(frame) for frame in frames[1:]])
         return self._future(memories[-1], next_actions, final_only)
 
@@ -122,15 +107,15 @@ class WagPredictor(LatentPredictor):
         c = self.config
         check_window(c, window)
         history_len = c.history_len
-        tokens = self._tokens(window.slots[:, :history_len], window.proprio[:, :history_len],
-                              window.actions[:, :history_len])  # (batch, T_h, 6, dim)
+        tokens = self.tokenizer(window.slots[:, :history_len], window.proprio[:, :history_len],
+                                window.actions[:, :history_len])  # (batch, T_h, 6, dim)
         # Edges come from the unmasked tokens; the masked slots' features are then hidden (Alg. 1).
         history_graphs = self.graph_constructor(tokens)
         slot_mask = self.masker.select(history_graphs, shard)  # (batch, n_slots)
         visible = self.mask_token.apply_to_history(tokens, slot_mask)
         memories = self.encoder([visible[:, t] for t in range(history_len)],
                                 [history_graphs.at(t) for t in range(1, history_len)])
-        recovered = self.masked_state_head(self._slot_memories(torch.stack(memories[1:], dim=1)))
+        recovered = self.masked_state_head(torch.stack(memories[1:], dim=1)[:, :, : c.n_slots])
         loss_mask = masked_state_loss(recovered, window.slots[:, 1:history_len], slot_mask)
         pred_slots, pred_proprio = self._future(memories[-1], window.actions[:, history_len - 1:])
         loss_futu = future_loss(pred_slots, pred_proprio, window.slots[:, history_len:],

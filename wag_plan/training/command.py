@@ -14,8 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
-                                   EDGE_WEIGHTS, MEMORY_UPDATES, MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
-from wag_plan.model.token_norm import TOKEN_NORMS
+                                   MEMORY_UPDATES, MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
 from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
@@ -26,8 +25,7 @@ _SHARED_MODEL_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "fr
 _WAG_FLAGS = {**_SHARED_MODEL_FLAGS, "graph": "graph", "k": "k_neighbours", "masking": "masking",
               "mask_scope": "mask_scope", "beyond_horizon": "beyond_horizon",
               "action_edges": "action_edges", "messages": "messages",
-              "memory_update": "memory_update", "token_norm": "token_norm",
-              "edge_weights": "edge_weights", "slot_identity": "slot_identity"}
+              "memory_update": "memory_update"}
 _CJEPA_FLAGS = {**_SHARED_MODEL_FLAGS, "depth": "depth", "heads": "n_heads", "dropout": "dropout",
                 "attention": "attention"}
 # The MLP has no masking and one loss: the masked-state flags do not apply to it.
@@ -120,15 +118,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--memory-update", choices=MEMORY_UPDATES,
                    help="wag only: gru = each memory node's GRU (paper); residual = the node's token plus a "
                         "learned change (zero at the start: an untrained node copies its token)")
-    m.add_argument("--edge-weights", choices=EDGE_WEIGHTS,
-                   help="wag only: cosine = a neighbour is heard with weight cos(x_i, x_j) (paper); one = "
-                        "every edge weighs 1, the graph only picks who talks")
-    m.add_argument("--token-norm", choices=TOKEN_NORMS,
-                   help="wag only: layer = a LayerNorm per token before each block (paper); none = the "
-                        "standardised tokens as they are (a per-token LayerNorm drops a token's norm)")
-    m.add_argument("--slot-identity", action="store_true", default=None,
-                   help="wag only: a learned vector per slot added to its token (the standardised slots "
-                        "lose their identity: on pose tokens the block and the agent share feature columns)")
     m.add_argument("--no-tgnn", action="store_true", help="wag only: ablate the temporal GNN")
     m.add_argument("--no-memory-predictor", action="store_true", help="wag only: ablate the memory predictor")
     m.add_argument("--depth", type=int, help="cjepa only")
