@@ -180,7 +180,7 @@ def test_the_first_history_frame_reaches_the_encoder_unmasked() -> None:
     window = _window()
     seen: list[torch.Tensor] = []
     original = model.encoder.forward
-    model.encoder.forward = lambda frames, graphs: (seen.extend(frames), original(frames, graphs))[1]
+    model.encoder.forward = lambda frames, graphs, hidden: (seen.extend(frames), original(frames, graphs, hidden))[1]
     parts = model(window)
     tokens = model.tokenizer(window.slots[:, :3], window.proprio[:, :3], window.actions[:, :3])
     torch.testing.assert_close(seen[0], tokens[:, 0])
@@ -277,7 +277,7 @@ def test_a_gru_memory_cannot_grow_past_its_range_the_residual_update_can() -> No
     torch.manual_seed(0)
     memory = torch.full((64, 5, DIM), 3.0)
     inputs = torch.randn(64, 5, 32) * 10
-    with torch.no_grad():
+    with torch.no_grad():  # illustrates the bound (a convex mix of 3 and tanh), which cannot fail
         assert NodeGru(32, DIM)(inputs, memory).abs().max() <= 3.0
     update = ResidualNodeUpdate(32, DIM, 32)
     with torch.no_grad():
@@ -371,10 +371,10 @@ def test_a_checkpoint_that_predates_a_config_field_loads_against_the_default(tmp
 
 def test_typed_messages_weigh_each_sender_with_its_own_matrix() -> None:
     """TypedGnn against a dense sum: node i hears sum_j A_ij W_j LN(x_j) / K, and its own token through
-    its own W_self,i; swapping two senders' tokens changes what a receiver hears (TemporalGnn's
-    shared W_nbr would not notice with equal edge weights)."""
+    its own W_self,i; swapping a receiver's two senders changes what it hears (TemporalGnn's
+    shared W_nbr does not notice with equal edge weights)."""
     from wag_plan.model.graph import Graph
-    from wag_plan.model.tgnn import TypedGnn
+    from wag_plan.model.tgnn import TemporalGnn, TypedGnn
 
     torch.manual_seed(0)
     layer = TypedGnn(DIM, 32, 6)
@@ -388,5 +388,27 @@ def test_typed_messages_weigh_each_sender_with_its_own_matrix() -> None:
         torch.testing.assert_close(layer.messages(nodes, graph, 5), dense)
         own = torch.stack([normed[:, i] @ layer.self_weights[i] + layer.self_bias[i] for i in range(5)], dim=1)
         torch.testing.assert_close(layer(nodes, graph, 5), torch.nn.functional.gelu(own + dense))
-        swapped = nodes[:, [0, 1, 3, 2, 4, 5]]  # node 2 and 3 trade tokens; node 0 hears 1 and 2
+        swapped = nodes[:, [0, 2, 1, 3, 4, 5]]  # node 0's senders 1 and 2 trade tokens
         assert not torch.allclose(layer.messages(swapped, graph, 1), layer.messages(nodes, graph, 1))
+        shared = TemporalGnn(DIM, 32)
+        torch.testing.assert_close(shared.messages(swapped, graph, 1), shared.messages(nodes, graph, 1))
+
+
+def test_a_masked_slot_is_anchored_at_its_memory_under_the_residual_update() -> None:
+    """Inside the history the residual update adds its change to the observed token; a masked
+    slot's token is the mask token, so its anchor is its own memory (an untrained update, whose
+    change is zero, then keeps the memory for it and takes the observation for the others)."""
+    from wag_plan.model.graph import Graph
+    from wag_plan.model.tgnn import ResidualNodeUpdate, TemporalGnn, TransitionEncoder
+
+    torch.manual_seed(0)
+    encoder = TransitionEncoder(TemporalGnn(DIM, 32), ResidualNodeUpdate(32, DIM, 32), n_memory=5)
+    memory, frame = torch.randn(2, 5, DIM), torch.randn(2, 6, DIM)
+    graph = Graph(torch.tensor([[1, 2], [0, 2], [0, 1], [4, 5], [3, 5], [3, 4]]).expand(2, -1, -1), torch.ones(2, 6, 2))
+    hidden = torch.tensor([[True, False, False, False], [False, False, True, False]])
+    with torch.no_grad():
+        out = encoder.step(memory, frame, graph, hidden)
+        torch.testing.assert_close(out[0, 0], memory[0, 0])
+        torch.testing.assert_close(out[1, 2], memory[1, 2])
+        torch.testing.assert_close(out[0, 1:], frame[0, 1:5])
+        torch.testing.assert_close(encoder.step(memory, frame, graph), frame[:, :5])

@@ -1,4 +1,7 @@
-"""Object-centric memory transition, part (a): temporal GNN + per-node GRU memory (f_enc, Eq. 4).
+"""Object-centric memory transition, part (a): temporal GNN + per-node memory (f_enc, Eq. 4).
+
+Each memory node is updated by the paper's GRU or, with ``memory_update="residual"``, by its token
+plus a learned change (``ResidualNodeUpdate``).
 
 Nodes of a step are its 6 tokens. The slots and the proprio token are
 *memory nodes*: each keeps a memory h^i, initialised from the first history
@@ -21,8 +24,9 @@ from wag_plan.model.graph import Graph
 
 class _LearnedMessagePassing(nn.Module):
     """out_i = GELU(W_self LN(x_i) + m_i) for the first n_receivers nodes (dim -> width, fed to the
-    memory GRU), where m_i, what node i hears from its neighbours, is the subclass's ``_heard``.
-    The GRU's input gates are the second layer of this MLP, so the TGNN ends in its hidden width
+    node update), where m_i, what node i hears from its neighbours, is the subclass's ``_heard``.
+    The node update's input layer (the GRU's input gates, or ``ResidualNodeUpdate.input_weight``) is
+    the second layer of this MLP, so the TGNN ends in its hidden width
     rather than projecting back to dim first (one matmul fewer per node and step, which the
     planning latency budget needs). Subclasses create ``self_weight`` (dim -> width) themselves,
     where their weights were always drawn in that order, so a seed gives the weights it gave."""
@@ -120,13 +124,13 @@ class TypedGnn(_LearnedMessagePassing):
         self.sender_weights = nn.Parameter(torch.empty(n_nodes, dim, width).uniform_(-bound, bound))
 
     def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
-        sent = torch.einsum("bnd,ndw->bnw", normed, self.sender_weights)  # what each token says, (batch, n_nodes, width)
+        sent = torch.einsum("...nd,ndw->...nw", normed, self.sender_weights)  # what each token says, (batch, n_nodes, width)
         adjacency = graph.adjacency()[..., :n_receivers, :]
         return adjacency @ sent / graph.n_neighbours
 
     def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         normed = self.norm(nodes)
-        own = torch.einsum("bnd,ndw->bnw", normed[..., :n_receivers, :], self.self_weights[:n_receivers])
+        own = torch.einsum("...nd,ndw->...nw", normed[..., :n_receivers, :], self.self_weights[:n_receivers])
         return F.gelu(own + self.self_bias[:n_receivers] + self._heard(normed, graph, n_receivers))
 
 
@@ -234,7 +238,8 @@ def build_node_update(kind: str, input_dim: int, dim: int, width: int) -> NodeUp
 
 class TransitionEncoder(nn.Module):
     """f_enc: H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) over the observed history (Eq. 4), or with
-    ``memory_update="residual"`` H_t = S_t + change(TGNN(G_t^dagger), H_{t-1})."""
+    ``memory_update="residual"`` H_t = S_t + change(TGNN(G_t^dagger), H_{t-1}), where a masked
+    slot's S_t is its memory H_{t-1} (the mask token says nothing of where the object is)."""
 
     def __init__(self, message_passing: MessagePassing, memory_update: NodeUpdate, n_memory: int) -> None:
         super().__init__()
@@ -246,21 +251,26 @@ class TransitionEncoder(nn.Module):
         """H_t0 = S_t0: the first history frame's memory nodes. (batch, n_tokens, dim) -> (batch, n_memory, dim)."""
         return first_frame[:, : self.n_memory]
 
-    def step(self, memory: Tensor, frame: Tensor, graph: Graph) -> Tensor:
+    def step(self, memory: Tensor, frame: Tensor, graph: Graph, hidden: Tensor | None = None) -> Tensor:
         """memory: (batch, n_memory, dim); frame: (batch, n_tokens, dim), masked slots already
-        replaced; graph: the frame's graph. Returns the next memory (batch, n_memory, dim)."""
+        replaced; graph: the frame's graph; hidden: (batch, n_slots) bool, the masked slots, or None.
+        Returns the next memory (batch, n_memory, dim)."""
         # A residual update adds its change to the observed tokens: inside the history the memory
         # follows the observations, and what it learns is what they do not show (e.g. velocity).
-        return self.memory_update(self.message_passing(frame, graph, self.n_memory), memory,
-                                  frame[:, : self.n_memory])
+        anchor = frame[:, : self.n_memory]
+        if hidden is not None:
+            keep = torch.cat([hidden, hidden.new_zeros(hidden.shape[0], self.n_memory - hidden.shape[1])], dim=1)
+            anchor = torch.where(keep[..., None], memory, anchor)
+        return self.memory_update(self.message_passing(frame, graph, self.n_memory), memory, anchor)
 
-    def forward(self, frames: Sequence[Tensor], graphs: Sequence[Graph]) -> list[Tensor]:
+    def forward(self, frames: Sequence[Tensor], graphs: Sequence[Graph], hidden: Tensor | None = None) -> list[Tensor]:
         """frames: T_h tensors (batch_t, n_tokens, dim); graphs: the T_h - 1 graphs of frames[1:]
-        (H_t0 = S_t0 reads no graph, so the first frame's is never built).
-        Returns the memories H_t0 .. H_t, each (batch, n_memory, dim)."""
+        (H_t0 = S_t0 reads no graph, so the first frame's is never built); hidden: (batch, n_slots)
+        bool, the slots masked in frames[1:], or None. Returns the memories H_t0 .. H_t, each
+        (batch, n_memory, dim)."""
         if len(graphs) != len(frames) - 1:
             raise ValueError(f"expected the graphs of frames[1:] ({len(frames) - 1}), got {len(graphs)}")
         memories = [self.initial_memory(frames[0])]
         for frame, graph in zip(frames[1:], graphs):
-            memories.append(self.step(memories[-1], frame, graph))
+            memories.append(self.step(memories[-1], frame, graph, hidden))
         return memories

@@ -5,7 +5,7 @@ Training step on a window of T_h history + T_p future frames:
   2. G_t = Gamma_K(S_t) for every history frame, on the unmasked tokens (Alg. 1, line 3);
   3. the masker picks M slots from the graphs; they become the mask token in
      history frames 1 .. T_h - 1 (frame 0 stays visible);
-  4. H_t0 = S_t0, then H_t = MemGRU(TGNN(G_t^dagger), H_{t-1});
+  4. H_t0 = S_t0, then H_t = MemGRU(TGNN(G_t^dagger), H_{t-1}) (or the residual node update);
   5. g_mask reads the masked slots back from H_t  -> L_mask;
   6. the memory predictor rolls H forward T_p steps on graphs rebuilt from the
      memories, with the given action tokens; g_proj / the proprio head read
@@ -114,7 +114,7 @@ class WagPredictor(LatentPredictor):
         slot_mask = self.masker.select(history_graphs, shard)  # (batch, n_slots)
         visible = self.mask_token.apply_to_history(tokens, slot_mask)
         memories = self.encoder([visible[:, t] for t in range(history_len)],
-                                [history_graphs.at(t) for t in range(1, history_len)])
+                                [history_graphs.at(t) for t in range(1, history_len)], slot_mask)
         recovered = self.masked_state_head(torch.stack(memories[1:], dim=1)[:, :, : c.n_slots])
         loss_mask = masked_state_loss(recovered, window.slots[:, 1:history_len], slot_mask)
         pred_slots, pred_proprio = self._future(memories[-1], window.actions[:, history_len - 1:])

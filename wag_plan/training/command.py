@@ -114,7 +114,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--messages", choices=MESSAGE_KINDS,
                    help="wag only: node = the TGNN averages its neighbours' features (paper); edge = a "
                         "nonlinear message of receiver and sender on every edge (interaction networks); typed = "
-                        "each token's own sender and receiver weights")
+                        "each token's own sender and receiver weights (the encoders' slots come in a fixed order)")
     m.add_argument("--memory-update", choices=MEMORY_UPDATES,
                    help="wag only: gru = each memory node's GRU (paper); residual = the node's token plus a "
                         "learned change (zero at the start: an untrained node copies its token)")
