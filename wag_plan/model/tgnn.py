@@ -29,7 +29,8 @@ class _LearnedMessagePassing(nn.Module):
     the second layer of this MLP, so the TGNN ends in its hidden width
     rather than projecting back to dim first (one matmul fewer per node and step, which the
     planning latency budget needs). Subclasses create ``self_weight`` (dim -> width) themselves,
-    where their weights were always drawn in that order, so a seed gives the weights it gave."""
+    where their weights were always drawn in that order, so a seed gives the weights it gave; a
+    subclass whose W_self is not one matrix overrides ``_own``."""
 
     self_weight: nn.Linear
 
@@ -37,6 +38,10 @@ class _LearnedMessagePassing(nn.Module):
         super().__init__()
         self.out_dim = width
         self.norm = nn.LayerNorm(dim)
+
+    def _own(self, normed: Tensor, n_receivers: int) -> Tensor:
+        """W_self LN(x_i) + b: normed (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
+        return self.self_weight(normed[..., :n_receivers, :])
 
     def _heard(self, normed: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """normed: LN(nodes), (batch, n_nodes, dim) -> (batch, n_receivers, width)."""
@@ -49,7 +54,7 @@ class _LearnedMessagePassing(nn.Module):
     def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
         """nodes: (batch, n_nodes, dim) -> (batch, n_receivers, width) for the first n_receivers nodes."""
         normed = self.norm(nodes)
-        return F.gelu(self.self_weight(normed[..., :n_receivers, :]) + self._heard(normed, graph, n_receivers))
+        return F.gelu(self._own(normed, n_receivers) + self._heard(normed, graph, n_receivers))
 
 
 class TemporalGnn(_LearnedMessagePassing):
@@ -128,10 +133,9 @@ class TypedGnn(_LearnedMessagePassing):
         adjacency = graph.adjacency()[..., :n_receivers, :]
         return adjacency @ sent / graph.n_neighbours
 
-    def forward(self, nodes: Tensor, graph: Graph, n_receivers: int) -> Tensor:
-        normed = self.norm(nodes)
+    def _own(self, normed: Tensor, n_receivers: int) -> Tensor:
         own = torch.einsum("...nd,ndw->...nw", normed[..., :n_receivers, :], self.self_weights[:n_receivers])
-        return F.gelu(own + self.self_bias[:n_receivers] + self._heard(normed, graph, n_receivers))
+        return own + self.self_bias[:n_receivers]
 
 
 class NeighbourMean(nn.Module):
@@ -151,8 +155,7 @@ class NeighbourMean(nn.Module):
 MessagePassing = TemporalGnn | EdgeMlpGnn | TypedGnn | NeighbourMean
 
 
-def build_message_passing(tgnn: bool, dim: int, width: int, messages: str = "node",
-                          n_nodes: int = 6) -> MessagePassing:
+def build_message_passing(tgnn: bool, dim: int, width: int, messages: str, n_nodes: int) -> MessagePassing:
     """The TGNN (node-feature messages, per-edge ones with ``messages="edge"``, per-token weights with
     ``"typed"`` for ``n_nodes`` tokens a step), or its ablation."""
     if not tgnn:
