@@ -189,6 +189,29 @@ def test_edge_messages_reach_the_train_stage_and_the_default_keeps_its_arguments
         ReproduceConfig(messages="edge", predictor="cjepa")
 
 
+def test_the_node_update_width_and_rates_reach_the_train_stage_only_when_set(tmp_path: Path) -> None:
+    import pytest
+
+    from wag_plan.reproduce import ReproduceConfig, pipeline_stages
+
+    def train_argv(cfg: ReproduceConfig) -> list[str]:
+        return next(stage.argv for stage in pipeline_stages(cfg, tmp_path) if stage.name == "train")
+
+    plain = train_argv(ReproduceConfig())
+    for flag in ("--memory-update", "--mlp-width", "--lr-predictor", "--lr-action"):
+        assert flag not in plain  # the argv of runs made before the flags
+    argv = train_argv(ReproduceConfig(memory_update="residual", messages="typed", mlp_width=256,
+                                      lr_predictor=1e-3, lr_action=1e-3))
+    given = {flag: argv[argv.index(flag) + 1] for flag in
+             ("--memory-update", "--messages", "--mlp-width", "--lr-predictor", "--lr-action")}
+    assert given == {"--memory-update": "residual", "--messages": "typed", "--mlp-width": "256",
+                     "--lr-predictor": "0.001", "--lr-action": "0.001"}
+    with pytest.raises(ValueError, match="--predictor wag only"):
+        ReproduceConfig(memory_update="residual", predictor="cjepa")
+    with pytest.raises(ValueError, match="--mlp-width"):
+        ReproduceConfig(mlp_width=0)
+
+
 def test_a_failed_call_keeps_its_wall_time_in_the_stage_total(tmp_path: Path) -> None:
     import pytest
 

@@ -47,7 +47,7 @@ from typing import Any
 
 from wag_plan.atomic_io import copy_file_atomic, write_json_atomic
 from wag_plan.evaluation.world_model.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
-from wag_plan.model.config import MASKING_KINDS, MESSAGE_KINDS
+from wag_plan.model.config import MASKING_KINDS, MEMORY_UPDATES, MESSAGE_KINDS
 from wag_plan.training.config import LR_SCHEDULES
 
 STAGES_FILE = "stages.json"
@@ -115,6 +115,14 @@ class ReproduceConfig:
     # depend on both ends"). Passed to the train stage only when not the default, so that runs made
     # before the flag existed keep their stage settings (and resume).
     messages: str = "node"
+    # WaG's node update and its size: the paper's GRU at width 128 and rate 5e-4 by default. On
+    # true-pose tokens with the derived data, a residual update with typed messages at width 256 and
+    # rate 1e-3 planned at 70.7% against 17.3% (docs/EXPERIMENTS.md, "What WaG's block lacks on state
+    # tokens"). Passed to the train stage only when not the default, as `messages`.
+    memory_update: str = "gru"
+    mlp_width: int = 128
+    lr_predictor: float = 5e-4
+    lr_action: float = 5e-4
     # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block; a
     # wider, deeper MLP trained longer than the first policy's 512 x 2 for 10 epochs, whose val loss
     # it beat from epoch 4 on (README, Planners beyond the published CEM).
@@ -157,6 +165,12 @@ class ReproduceConfig:
         if self.messages not in MESSAGE_KINDS or (self.messages != "node" and self.predictor != "wag"):
             raise ValueError(f"--messages is one of {MESSAGE_KINDS} and applies to --predictor wag only; got "
                              f"{self.messages!r} with --predictor {self.predictor}")
+        if self.memory_update not in MEMORY_UPDATES or (self.memory_update != "gru" and self.predictor != "wag"):
+            raise ValueError(f"--memory-update is one of {MEMORY_UPDATES} and applies to --predictor wag only; got "
+                             f"{self.memory_update!r} with --predictor {self.predictor}")
+        if self.mlp_width < 1 or self.lr_predictor <= 0 or self.lr_action <= 0:
+            raise ValueError(f"--mlp-width must be >= 1 and the rates > 0; got {self.mlp_width}, "
+                             f"{self.lr_predictor}, {self.lr_action}")
 
 
 class StageFailed(RuntimeError):
@@ -287,6 +301,10 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         *(["--action-edges", cfg.action_edges, "--masking", cfg.masking]
                           if cfg.predictor == "wag" else []),
                         *(["--messages", cfg.messages] if cfg.messages != "node" else []),
+                        *(["--memory-update", cfg.memory_update] if cfg.memory_update != "gru" else []),
+                        *(["--mlp-width", str(cfg.mlp_width)] if cfg.mlp_width != 128 else []),
+                        *(["--lr-predictor", str(cfg.lr_predictor)] if cfg.lr_predictor != 5e-4 else []),
+                        *(["--lr-action", str(cfg.lr_action)] if cfg.lr_action != 5e-4 else []),
                         *(["--extra-data", str(p["derived"])] if derived_stages else [])],
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
@@ -555,7 +573,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--masking", choices=MASKING_KINDS, default=defaults.masking,
                    help="WaG's history masking in training (paper: centrality)")
     p.add_argument("--messages", choices=MESSAGE_KINDS, default=defaults.messages,
-                   help="WaG's TGNN messages: node (paper) or edge (a message of receiver and sender)")
+                   help="WaG's TGNN messages: node (paper), edge (a message of receiver and sender) or typed "
+                        "(each token's own sender and receiver weights)")
+    p.add_argument("--memory-update", choices=MEMORY_UPDATES, default=defaults.memory_update,
+                   help="WaG's memory node update: gru (paper) or residual (the token plus a learned change)")
+    p.add_argument("--mlp-width", type=int, default=defaults.mlp_width, help="the predictor's MLP width")
+    p.add_argument("--lr-predictor", type=float, default=defaults.lr_predictor)
+    p.add_argument("--lr-action", type=float, default=defaults.lr_action)
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
                    help="the predictor's learning-rate schedule (paper: constant)")
     p.add_argument("--lr-final", type=float, default=defaults.lr_final,
@@ -606,7 +630,9 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           masking=args.masking, messages=args.messages, lr_schedule=args.lr_schedule,
+                           masking=args.masking, messages=args.messages,
+                           memory_update=args.memory_update, mlp_width=args.mlp_width,
+                           lr_predictor=args.lr_predictor, lr_action=args.lr_action, lr_schedule=args.lr_schedule,
                            lr_final=args.lr_final,
                            proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
                            proposal_hidden_layers=args.proposal_hidden_layers,
