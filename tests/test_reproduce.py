@@ -182,7 +182,7 @@ def test_edge_messages_reach_the_train_stage_and_the_default_keeps_its_arguments
     def train_argv(cfg: ReproduceConfig) -> list[str]:
         return next(stage.argv for stage in pipeline_stages(cfg, tmp_path) if stage.name == "train")
 
-    assert "--messages" not in train_argv(ReproduceConfig())  # the argv of runs made before the flag
+    assert "--messages" not in train_argv(ReproduceConfig(messages="node"))  # the argv of runs made before the flag
     edge = train_argv(ReproduceConfig(messages="edge"))
     assert edge[edge.index("--messages") + 1] == "edge"
     with pytest.raises(ValueError, match="--predictor wag only"):
@@ -197,19 +197,32 @@ def test_the_node_update_width_and_rates_reach_the_train_stage_only_when_set(tmp
     def train_argv(cfg: ReproduceConfig) -> list[str]:
         return next(stage.argv for stage in pipeline_stages(cfg, tmp_path) if stage.name == "train")
 
-    plain = train_argv(ReproduceConfig())
-    for flag in ("--memory-update", "--mlp-width", "--lr-predictor", "--lr-action"):
-        assert flag not in plain  # the argv of runs made before the flags
-    argv = train_argv(ReproduceConfig(memory_update="residual", messages="typed", mlp_width=256,
-                                      lr_predictor=1e-3, lr_action=1e-3))
+    paper = train_argv(ReproduceConfig(memory_update="gru", messages="node", mlp_width=128,
+                                       lr_predictor=5e-4, lr_action=5e-4))
+    for flag in ("--memory-update", "--messages", "--mlp-width", "--lr-predictor", "--lr-action"):
+        assert flag not in paper  # the argv of runs made before the flags
+    argv = train_argv(ReproduceConfig())  # the shipped recipe
     given = {flag: argv[argv.index(flag) + 1] for flag in
              ("--memory-update", "--messages", "--mlp-width", "--lr-predictor", "--lr-action")}
     assert given == {"--memory-update": "residual", "--messages": "typed", "--mlp-width": "256",
                      "--lr-predictor": "0.001", "--lr-action": "0.001"}
     with pytest.raises(ValueError, match="--predictor wag only"):
-        ReproduceConfig(memory_update="residual", predictor="cjepa")
+        ReproduceConfig(memory_update="residual", messages="node", predictor="cjepa")
     with pytest.raises(ValueError, match="--mlp-width"):
         ReproduceConfig(mlp_width=0)
+
+
+def test_reproduce_cjepa_from_the_cli_leaves_wags_node_update_out() -> None:
+    import argparse
+
+    from wag_plan.reproduce import _config_from_args, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    cjepa = _config_from_args(parser.parse_args(["reproduce", "--out", "x", "--predictor", "cjepa"]))
+    assert (cjepa.messages, cjepa.memory_update) == ("node", "gru")
+    wag = _config_from_args(parser.parse_args(["reproduce", "--out", "x"]))
+    assert (wag.messages, wag.memory_update, wag.encoder_kind) == ("typed", "residual", "pose")
 
 
 def test_a_failed_call_keeps_its_wall_time_in_the_stage_total(tmp_path: Path) -> None:

@@ -78,26 +78,23 @@ class ReproduceConfig:
     # paired 24 vs 9 episodes over the 300, p = 0.014 (docs/EXPERIMENTS.md, "Planner-style data").
     derived_episodes: int = 4000
     derived_val_episodes: int = 200
-    # The shipped recipe. `--encoder-kind pose --encoder-minutes 20` (its 12,000 steps end in ~12 min)
-    # wins every encoder measurement, but its pipeline is not measured to plan better yet: WaG + CEM
-    # 26.0% with a predictor cut at 8 of 12 epochs (docs/EXPERIMENTS.md, "The pose encoder").
-    # A fresh 60-minute run (runs/reproduce_v6) reached decoder fg-ARI 0.909 (0.899 here) but its last
-    # weights held the agent less reliably (order 0.94), and every planner did worse with it (WaG + CEM
-    # 21.3% vs 26.7%; README, Object encoder).
-    encoder_kind: str = "supervised"
-    encoder_minutes: float = 40.0
+    # The pose encoder (its 12,000 steps end well inside the 20 minutes): with the derived data and
+    # the node update below, WaG + the published CEM plans at 68.7% on seeds 0 1 2 against the
+    # Slot Attention checkpoint's 30.7% (docs/EXPERIMENTS.md, "The pose pipeline with the state-token
+    # recipe"). `--encoder-kind supervised --encoder-minutes 40` is the previous shipped encoder.
+    encoder_kind: str = "pose"
+    encoder_minutes: float = 20.0
     # The latest encoder weights: the best attention-mask score (the selection of earlier versions)
     # picked weights whose slots found the block within 24.4 px against the last weights' 17.0 px; the
     # decoder-mask score used now peaked at the last validation of a 60-minute run (README, Object encoder).
     encoder_keep: str = "last"
     predictor: str = "wag"
-    # A cosine schedule over this many epochs: the run finishes at its lowest rate. Expert data alone
-    # took 20 epochs (val loss flat over epochs 17-20: 0.1251, 0.1257, 0.1245, 0.1247; 44 to 54 min on
-    # 2 cores); the derived episodes double an epoch's windows, so 10 epochs take the same steps and
-    # time, as the MLP's 13 against 26 did when the planner-style data was measured.
-    predictor_epochs: int = 10
+    # A cosine schedule over this many epochs: the run finishes at its lowest rate. Six epochs over
+    # the expert's and the derived windows (13,824 batches) are the schedule the recipe was found
+    # with on true-pose tokens; 35.3 min on 2 cores, so the cap is there for slower machines only.
+    predictor_epochs: int = 6
     predictor_batch_size: int = 256
-    predictor_minutes: float = 60.0
+    predictor_minutes: float = 120.0
     pred_len: int = 5
     action_edges: str = "all"
     # The paper weighs its masked-state loss 1.0. Without it (0.0) the future val loss fell from 0.117
@@ -111,18 +108,16 @@ class ReproduceConfig:
     masking: str = "none"
     lr_schedule: str = "cosine"
     lr_final: float = 0.05
-    # The paper's TGNN messages ("node"); "edge" = EdgeMlpGnn (README, World model, "Messages that
-    # depend on both ends"). Passed to the train stage only when not the default, so that runs made
-    # before the flag existed keep their stage settings (and resume).
-    messages: str = "node"
-    # WaG's node update and its size: the paper's GRU at width 128 and rate 5e-4 by default. On
-    # true-pose tokens with the derived data, a residual update with typed messages at width 256 and
-    # rate 1e-3 planned at 70.7% against 17.3% (docs/EXPERIMENTS.md, "What WaG's block lacks on state
-    # tokens"). Passed to the train stage only when not the default, as `messages`.
-    memory_update: str = "gru"
-    mlp_width: int = 128
-    lr_predictor: float = 5e-4
-    lr_action: float = 5e-4
+    # WaG's node update and its size (the paper's: node messages, a GRU, width 128, rate 5e-4). On
+    # true-pose tokens with the derived data, typed messages and a residual update at width 256 and
+    # rate 1e-3 planned at 70.7% against the paper's 17.3% (docs/EXPERIMENTS.md, "What WaG's block
+    # lacks on state tokens"). Each reaches the train stage only when not the paper's value, so that
+    # runs made before these fields existed keep their stage settings (and resume).
+    messages: str = "typed"
+    memory_update: str = "residual"
+    mlp_width: int = 256
+    lr_predictor: float = 1e-3
+    lr_action: float = 1e-3
     # Trained on goals 1..5 blocks ahead and told which, so that it can be replanned every block; a
     # wider, deeper MLP trained longer than the first policy's 512 x 2 for 10 epochs, whose val loss
     # it beat from epoch 4 on (README, Planners beyond the published CEM).
@@ -572,11 +567,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weight of the masked-state loss (paper: 1.0)")
     p.add_argument("--masking", choices=MASKING_KINDS, default=defaults.masking,
                    help="WaG's history masking in training (paper: centrality)")
-    p.add_argument("--messages", choices=MESSAGE_KINDS, default=defaults.messages,
-                   help="WaG's TGNN messages: node (paper), edge (a message of receiver and sender) or typed "
-                        "(each token's own sender and receiver weights)")
-    p.add_argument("--memory-update", choices=MEMORY_UPDATES, default=defaults.memory_update,
-                   help="WaG's memory node update: gru (paper) or residual (the token plus a learned change)")
+    p.add_argument("--messages", choices=MESSAGE_KINDS, default=None,
+                   help=f"WaG's TGNN messages: node (paper), edge (a message of receiver and sender) or typed "
+                        f"(each token's own sender and receiver weights); default {defaults.messages}")
+    p.add_argument("--memory-update", choices=MEMORY_UPDATES, default=None,
+                   help=f"WaG's memory node update: gru (paper) or residual (the token plus a learned change); "
+                        f"default {defaults.memory_update}")
     p.add_argument("--mlp-width", type=int, default=defaults.mlp_width, help="the predictor's MLP width")
     p.add_argument("--lr-predictor", type=float, default=defaults.lr_predictor)
     p.add_argument("--lr-action", type=float, default=defaults.lr_action)
@@ -621,6 +617,10 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
+    # WaG's own defaults; another predictor gets the values that ask for nothing of it.
+    wag = args.predictor == "wag"
+    messages = args.messages or (ReproduceConfig.messages if wag else "node")
+    memory_update = args.memory_update or (ReproduceConfig.memory_update if wag else "gru")
     return ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
                            val_episodes=args.val_episodes, episode_steps=args.episode_steps,
                            derived_episodes=args.derived_episodes, derived_val_episodes=args.derived_val_episodes,
@@ -630,8 +630,8 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           masking=args.masking, messages=args.messages,
-                           memory_update=args.memory_update, mlp_width=args.mlp_width,
+                           masking=args.masking, messages=messages,
+                           memory_update=memory_update, mlp_width=args.mlp_width,
                            lr_predictor=args.lr_predictor, lr_action=args.lr_action, lr_schedule=args.lr_schedule,
                            lr_final=args.lr_final,
                            proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
