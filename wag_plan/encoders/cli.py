@@ -99,11 +99,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="checkpoint to write (see --keep)")
     p.add_argument("--keep", choices=("best", "last"), default="best",
                    help="write the best-validation-score weights (default) or the latest ones to --out")
-    p.add_argument("--kind", choices=("supervised", "pose", "unsupervised", "state"), default="supervised",
-                   help="supervised (default, the shipped encoder): Slot Attention supervised by the renderer's "
-                        "masks; pose: keypoint slots that hold the objects' poses, supervised by the simulator's "
-                        "poses; unsupervised: Slot Attention from reconstruction alone; state: tokens from the "
-                        "simulator state (an ablation)")
+    p.add_argument("--kind", choices=("pose", "supervised", "unsupervised", "state"), default="pose",
+                   help="pose (default, the shipped encoder): keypoint slots that hold the objects' poses, "
+                        "supervised by the simulator's poses; supervised: Slot Attention supervised by the "
+                        "renderer's masks (shipped until 2026-12-24); unsupervised: Slot Attention from "
+                        "reconstruction alone; state: tokens from the simulator state (an ablation)")
     p.add_argument("--image-size", type=int, default=64, help="frame size the pose encoder reads (--kind pose "
                    "without --data; with --data it must match the dataset's)")
     p.add_argument("--minutes", type=float,
