@@ -215,12 +215,19 @@ def test_the_node_update_width_and_rates_reach_the_train_stage_only_when_set(tmp
 def test_reproduce_cjepa_from_the_cli_leaves_wags_node_update_out() -> None:
     import argparse
 
-    from wag_plan.reproduce import _config_from_args, register
+    import pytest
+
+    from wag_plan.reproduce import _config_from_args, pipeline_stages, register
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     cjepa = _config_from_args(parser.parse_args(["reproduce", "--out", "x", "--predictor", "cjepa"]))
     assert (cjepa.messages, cjepa.memory_update) == ("node", "gru")
+    cjepa_train = next(s.argv for s in pipeline_stages(cjepa, Path("x")) if s.name == "train")
+    for flag in ("--messages", "--memory-update", "--mlp-width", "--lr-predictor", "--lr-action"):
+        assert flag not in cjepa_train  # C-JEPA keeps its own width (2048) and rates
+    with pytest.raises(ValueError, match="--mlp-width set WaG's node"):
+        _config_from_args(parser.parse_args(["reproduce", "--out", "x", "--predictor", "cjepa", "--mlp-width", "64"]))
     wag = _config_from_args(parser.parse_args(["reproduce", "--out", "x"]))
     assert (wag.messages, wag.memory_update, wag.encoder_kind) == ("typed", "residual", "pose")
 

@@ -47,13 +47,23 @@ from typing import Any
 
 from wag_plan.atomic_io import copy_file_atomic, write_json_atomic
 from wag_plan.evaluation.world_model.latent_model import ENCODER_FILE, PREDICTOR_FILES, PROPOSAL_FILE
-from wag_plan.model.config import MASKING_KINDS, MEMORY_UPDATES, MESSAGE_KINDS
-from wag_plan.training.config import LR_SCHEDULES
+from wag_plan.model.config import MASKING_KINDS, MEMORY_UPDATES, MESSAGE_KINDS, WagConfig
+from wag_plan.training.config import LR_SCHEDULES, TrainConfig
 
 STAGES_FILE = "stages.json"
 PROVENANCE_FILE = "provenance.json"
 # What assemble_checkpoint copies into OUT/checkpoint, under the names the evaluator loads.
 ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
+# WaG's node as the paper has it, i.e. what `wag-plan train` uses when these flags are left out. The
+# train stage passes a node field only where it differs from this, so that runs made before the
+# fields existed keep their argv (and resume), and another predictor keeps its own width and rates.
+PAPER_NODE: dict[str, Any] = {"messages": WagConfig.messages, "memory_update": WagConfig.memory_update,
+                              "mlp_width": WagConfig.mlp_width, "lr_predictor": TrainConfig.lr_predictor,
+                              "lr_action": TrainConfig.lr_action}
+
+
+def _flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
 
 
 def require_counts(counts: dict[str, int]) -> None:
@@ -157,12 +167,13 @@ class ReproduceConfig:
                              f"and {self.predictor_minutes}")
         if not self.eval_seeds:
             raise ValueError("--eval-seeds: give at least one seed")
-        if self.messages not in MESSAGE_KINDS or (self.messages != "node" and self.predictor != "wag"):
-            raise ValueError(f"--messages is one of {MESSAGE_KINDS} and applies to --predictor wag only; got "
-                             f"{self.messages!r} with --predictor {self.predictor}")
-        if self.memory_update not in MEMORY_UPDATES or (self.memory_update != "gru" and self.predictor != "wag"):
-            raise ValueError(f"--memory-update is one of {MEMORY_UPDATES} and applies to --predictor wag only; got "
-                             f"{self.memory_update!r} with --predictor {self.predictor}")
+        if self.messages not in MESSAGE_KINDS or self.memory_update not in MEMORY_UPDATES:
+            raise ValueError(f"--messages is one of {MESSAGE_KINDS} and --memory-update one of {MEMORY_UPDATES}; "
+                             f"got {self.messages!r} and {self.memory_update!r}")
+        changed = [_flag(field) for field, paper in PAPER_NODE.items() if getattr(self, field) != paper]
+        if changed and self.predictor != "wag":
+            raise ValueError(f"{', '.join(changed)} set WaG's node and apply to --predictor wag only; with "
+                             f"--predictor {self.predictor} give the paper's values {PAPER_NODE}")
         if self.mlp_width < 1 or self.lr_predictor <= 0 or self.lr_action <= 0:
             raise ValueError(f"--mlp-width must be >= 1 and the rates > 0; got {self.mlp_width}, "
                              f"{self.lr_predictor}, {self.lr_action}")
@@ -295,11 +306,8 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                         "--lr-schedule", cfg.lr_schedule, "--lr-final", str(cfg.lr_final),
                         *(["--action-edges", cfg.action_edges, "--masking", cfg.masking]
                           if cfg.predictor == "wag" else []),
-                        *(["--messages", cfg.messages] if cfg.messages != "node" else []),
-                        *(["--memory-update", cfg.memory_update] if cfg.memory_update != "gru" else []),
-                        *(["--mlp-width", str(cfg.mlp_width)] if cfg.mlp_width != 128 else []),
-                        *(["--lr-predictor", str(cfg.lr_predictor)] if cfg.lr_predictor != 5e-4 else []),
-                        *(["--lr-action", str(cfg.lr_action)] if cfg.lr_action != 5e-4 else []),
+                        *[arg for field, paper in PAPER_NODE.items() if getattr(cfg, field) != paper
+                          for arg in (_flag(field), str(getattr(cfg, field)))],
                         *(["--extra-data", str(p["derived"])] if derived_stages else [])],
               "--resume", p["predictor_run"] / "last.pt", outputs=(p["predictor_run"],)),
         Stage("train-proposal", ["train-proposal", "--data", str(p["data"]), "--out", str(p["proposal_run"]),
@@ -573,9 +581,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-update", choices=MEMORY_UPDATES, default=None,
                    help=f"WaG's memory node update: gru (paper) or residual (the token plus a learned change); "
                         f"default {defaults.memory_update}")
-    p.add_argument("--mlp-width", type=int, default=defaults.mlp_width, help="the predictor's MLP width")
-    p.add_argument("--lr-predictor", type=float, default=defaults.lr_predictor)
-    p.add_argument("--lr-action", type=float, default=defaults.lr_action)
+    p.add_argument("--mlp-width", type=int, default=None, help=f"WaG's MLP width; default {defaults.mlp_width}")
+    p.add_argument("--lr-predictor", type=float, default=None,
+                   help=f"WaG's predictor rate; default {defaults.lr_predictor}")
+    p.add_argument("--lr-action", type=float, default=None,
+                   help=f"WaG's action-encoder rate; default {defaults.lr_action}")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
                    help="the predictor's learning-rate schedule (paper: constant)")
     p.add_argument("--lr-final", type=float, default=defaults.lr_final,
@@ -617,10 +627,13 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
-    # WaG's own defaults; another predictor gets the values that ask for nothing of it.
-    wag = args.predictor == "wag"
-    messages = args.messages or (ReproduceConfig.messages if wag else "node")
-    memory_update = args.memory_update or (ReproduceConfig.memory_update if wag else "gru")
+    # The node flags left out: WaG's recipe for WaG; for another predictor the paper's node, which the
+    # train stage leaves out, so that it trains with its own width and rates.
+    given = {field: getattr(args, field) for field in PAPER_NODE if getattr(args, field) is not None}
+    if given and args.predictor != "wag":
+        raise ValueError(f"{', '.join(map(_flag, given))} set WaG's node and apply to --predictor wag only")
+    node = {**(PAPER_NODE if args.predictor != "wag" else {f: getattr(ReproduceConfig, f) for f in PAPER_NODE}),
+            **given}
     return ReproduceConfig(seed=args.seed, workers=args.workers, episodes=args.episodes,
                            val_episodes=args.val_episodes, episode_steps=args.episode_steps,
                            derived_episodes=args.derived_episodes, derived_val_episodes=args.derived_val_episodes,
@@ -630,9 +643,7 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            predictor_epochs=args.predictor_epochs,
                            predictor_batch_size=args.predictor_batch_size, predictor_minutes=args.predictor_minutes,
                            pred_len=args.pred_len, action_edges=args.action_edges, lambda_mask=args.lambda_mask,
-                           masking=args.masking, messages=messages,
-                           memory_update=memory_update, mlp_width=args.mlp_width,
-                           lr_predictor=args.lr_predictor, lr_action=args.lr_action, lr_schedule=args.lr_schedule,
+                           masking=args.masking, **node, lr_schedule=args.lr_schedule,
                            lr_final=args.lr_final,
                            proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
                            proposal_hidden_layers=args.proposal_hidden_layers,
