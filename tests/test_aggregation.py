@@ -158,6 +158,21 @@ def test_several_extra_datasets_join_the_epoch_once_each(two_datasets: tuple[Pat
         train(_options(main_dir, tmp_path / "two", extra_data=(second, extra_dir), extra_repeat=2, resume=True))
 
 
+def test_extra_repeat_weighs_each_extra_dataset_by_its_own_count(two_datasets: tuple[Path, Path],
+                                                                   tmp_path: Path) -> None:
+    main_dir, extra_dir = two_datasets
+    second = make_fake_dataset(tmp_path / "second", train_episodes=3, seed=2)
+    train(_options(main_dir, tmp_path / "each", extra_data=(extra_dir, second), extra_repeat=(1, 3)))
+    log = json.loads((tmp_path / "each" / "log.json").read_text())
+    n_extra, n_second = len(_windows(extra_dir, main_dir)), len(_windows(second, main_dir))
+    assert log["data"]["extra_windows"] == n_extra + 3 * n_second
+    assert log["data"]["extra_repeat"] == [1, 3]
+    with pytest.raises(ValueError, match="one count for all --extra-data directories or one each"):
+        train(_options(main_dir, tmp_path / "bad", extra_data=(extra_dir, second), extra_repeat=(1, 2, 3)))
+    with pytest.raises(ValueError, match="must be >= 1"):
+        train(_options(main_dir, tmp_path / "bad", extra_data=(extra_dir, second), extra_repeat=(1, 0)))
+
+
 def test_a_recorded_set_too_short_for_a_window_is_skipped_but_not_all_of_them(two_datasets: tuple[Path, Path],
                                                                               tmp_path: Path) -> None:
     main_dir, extra_dir = two_datasets

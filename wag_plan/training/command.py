@@ -63,8 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(`wag-plan evaluate --record DIR`, encoded with --data's encoder; one per round of data "
                         "aggregation); their val splits are logged together as val_extra_rollout, while best.pt is "
                         "still chosen on --data's val split")
-    p.add_argument("--extra-repeat", type=int, default=1,
-                   help="each --extra-data window appears this many times per epoch (default %(default)s)")
+    p.add_argument("--extra-repeat", type=int, nargs="+", default=[1], metavar="N",
+                   help="each --extra-data window appears this many times per epoch: one count for all, or one "
+                        "per --extra-data directory, in its order (default 1)")
     p.add_argument("--max-episodes", type=int, default=None, metavar="N",
                    help="train on the first N episodes of --data's train split only, for data-volume curves "
                         "(validation and normalisation statistics still use the whole dataset)")
@@ -172,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
     options = TrainOptions(data_dir=args.data, out_dir=args.out or Path("runs") / args.predictor, model=model_cfg,
                            train=train_config_from_args(args), slots_hash=args.slots_hash, device=args.device,
                            resume=args.resume, max_minutes=args.max_minutes, progress=not args.no_progress,
-                           extra_data=tuple(args.extra_data), extra_repeat=args.extra_repeat, init_from=args.init_from,
+                           extra_data=tuple(args.extra_data), init_from=args.init_from,
+                           extra_repeat=args.extra_repeat[0] if len(args.extra_repeat) == 1 else tuple(args.extra_repeat),
                            max_episodes=args.max_episodes)
     summary = train(options)
     if summary.main_process and summary.history:

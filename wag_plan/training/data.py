@@ -181,16 +181,26 @@ class MixedWindows:
                              for name in ("slots", "proprio", "actions")))
 
 
-def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash: str, n_frames: int, frameskip: int,
-                  stats: NormStats, n_slots: int, slot_dim: int, *, main_data: Path,
+def extra_repeats(repeat: int | tuple[int, ...] | list[int], n_dirs: int) -> list[int]:
+    """``--extra-repeat``: one count for every ``--extra-data`` directory, or one count each."""
+    counts = [repeat] if isinstance(repeat, int) else list(repeat)
+    if len(counts) not in (1, n_dirs):
+        raise ValueError(f"--extra-repeat takes one count for all --extra-data directories or one each; got "
+                         f"{len(counts)} counts for {n_dirs} directories")
+    if any(count < 1 for count in counts):
+        raise ValueError(f"--extra-repeat must be >= 1, got {counts}")
+    return counts * n_dirs if len(counts) == 1 else counts
+
+
+def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int | tuple[int, ...], encoder_hash: str,
+                  n_frames: int, frameskip: int, stats: NormStats, n_slots: int, slot_dim: int, *, main_data: Path,
                   with_val: bool = True) -> tuple[list[tuple[SplitWindows, int]], MixedWindows | None]:
     """Recorded datasets (``--extra-data``) as sources of an epoch's mix: their train windows as
-    (windows, ``repeat``) pairs, and, ``with_val``, their val windows pooled (else None: a caller
-    that validates on ``main_data`` alone needs no extra val window). They are read through the
-    main dataset's slot encoder and normalisation: the extra sets are too small, and too unlike the
-    expert's, to define them."""
-    if repeat < 1:
-        raise ValueError(f"--extra-repeat must be >= 1, got {repeat}")
+    (windows, repeats) pairs, ``repeat`` times each (one count, or one per directory), and,
+    ``with_val``, their val windows pooled (else None: a caller that validates on ``main_data``
+    alone needs no extra val window). They are read through the main dataset's slot encoder and
+    normalisation: the extra sets are too small, and too unlike the expert's, to define them."""
+    repeats = extra_repeats(repeat, len(dirs))
     resolved = [Path(path).resolve() for path in dirs]
     if len(set(resolved)) < len(resolved):
         raise ValueError(f"--extra-data names a directory twice: {[str(p) for p in dirs]}; "
@@ -200,7 +210,7 @@ def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash
                          "already; give only other datasets")
     main_meta = read_dataset_meta(Path(main_data))
     train_parts, val_parts = [], []
-    for extra in map(Path, dirs):
+    for extra, extra_repeat in zip(map(Path, dirs), repeats):
         meta = read_dataset_meta(extra)
         # One encoder reads them all, so their frames must be of one size and format.
         for key in ("render_size", "format_version"):
@@ -210,7 +220,7 @@ def extra_windows(dirs: tuple[Path, ...] | list[Path], repeat: int, encoder_hash
                                  f"--data (`wag-plan derive --source {main_data}`) or collect it at the same settings")
         require_slot_cache(extra, encoder_hash, "--extra-data", "the encoder of --data's", "ENCODER")
         slots = open_slot_cache(extra, encoder_hash, n_slots, slot_dim)
-        train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats), repeat))
+        train_parts.append((SplitWindows(extra, "train", slots["train"], n_frames, frameskip, stats), extra_repeat))
         if with_val:
             val_parts.append((SplitWindows(extra, "val", slots["val"], n_frames, frameskip, stats), 1))
     # A small recorded set may hold no episode as long as a window in one split; the others still count.

@@ -65,7 +65,7 @@ class TrainOptions:
     # round of data aggregation) added to every epoch, ``extra_repeat`` times each; their val
     # splits are reported together, not selected on.
     extra_data: tuple[Path, ...] = ()
-    extra_repeat: int = 1
+    extra_repeat: int | tuple[int, ...] = 1  # one count for all extra sets, or one each
     # Start from these predictor weights (fine-tuning) instead of a fresh initialisation.
     init_from: Path | None = None
     # Train on the first ``max_episodes`` episodes of --data's train split only (data-volume curves);
@@ -75,7 +75,9 @@ class TrainOptions:
     def sources(self) -> dict[str, Any]:
         """What a resumed run must share with the one it continues, beyond the configs."""
         return {"extra_data": [str(path) for path in self.extra_data] or None,
-                "extra_repeat": self.extra_repeat if self.extra_data else None,
+                # A single count stays an int, as runs made before per-set counts recorded it.
+                "extra_repeat": (None if not self.extra_data else self.extra_repeat
+                                 if isinstance(self.extra_repeat, int) else list(self.extra_repeat)),
                 "init_from": None if self.init_from is None else str(self.init_from),
                 "max_episodes": self.max_episodes}
 
