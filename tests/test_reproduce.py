@@ -27,7 +27,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stderr[-3000:]
 
     ckpt = out / "checkpoint"
-    assert {p.name for p in ckpt.iterdir()} >= {"encoder.pt", "wag.pt", "proposal.pt", "episodes.npz",
+    assert {p.name for p in ckpt.iterdir()} >= {"encoder.pt", "wag.pt", "mlp.pt", "proposal.pt", "episodes.npz",
                                                 "provenance.json"}
     provenance = json.loads((ckpt / "provenance.json").read_text())
     assert provenance["command"][:2] == ["wag-plan", "reproduce"]
@@ -53,6 +53,11 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert provenance["evaluate_cem_policy"]["planner"] == "cem-policy"
     assert provenance["evaluate_cem_policy_trust"]["cost"]["proposal_weight"] == 3.0
     assert provenance["evaluate_oracle_cem_policy"]["model"] == "oracle"
+    # The MLP baseline: the same slots and both datasets, planned with the published CEM.
+    mlp = provenance["mlp_baseline"]
+    assert mlp["evaluate"]["model"] == "mlp" and mlp["evaluate"]["planner"] == "cem"
+    assert mlp["training_log"]["predictor_config"]["predictor"] == "mlp"
+    assert mlp["training_log"]["data"]["extra_data"] == [str(out / "data-planner")]
     assert provenance["predictor"]["training_log"]["predictor_config"]["pred_len"] == 5
     assert provenance["predictor"]["training_log"]["predictor_config"]["lambda_mask"] == 0.0
     assert provenance["predictor"]["training_log"]["predictor_config"]["masking"] == "none"
@@ -64,12 +69,12 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     # A second run finds every stage done and re-runs none of them.
     second = _reproduce(out)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count("done earlier, skipped") == 17
+    assert second.stdout.count("done earlier, skipped") == 19
 
     # --rerun-from runs that stage and the later ones again; their old outputs are kept aside.
     third = _reproduce(out, "--rerun-from", "evaluate-policy")
     assert third.returncode == 0, third.stderr[-3000:]
-    assert third.stdout.count("done earlier, skipped") == 13
+    assert third.stdout.count("done earlier, skipped") == 15
     assert len(list((out / "superseded").glob("*/eval-policy/results.json"))) == 1
     assert (out / "eval-policy" / "results.json").is_file()
     unknown = _reproduce(out, "--rerun-from", "nonsense")
@@ -160,6 +165,27 @@ def test_counts_below_one_are_refused_up_front() -> None:
         ReproduceConfig(derived_episodes=-1)
     with pytest.raises(ValueError, match="--derived-val-episodes >= 1"):
         ReproduceConfig(derived_val_episodes=0)
+    with pytest.raises(ValueError, match=r"--mlp-baseline-epochs >= 0 \(0: no MLP baseline\); got -1"):
+        ReproduceConfig(mlp_baseline_epochs=-1)
+
+
+def test_the_mlp_baseline_trains_on_both_datasets_before_the_assembly_and_zero_epochs_drop_it() -> None:
+    from wag_plan.reproduce import ReproduceConfig, pipeline_stages
+
+    out = Path("/tmp/run")
+    stages = {s.name: s for s in pipeline_stages(ReproduceConfig(), out)}
+    names = list(stages)
+    # Trained before export-episodes (the checkpoint is assembled before "evaluate"), evaluated after it.
+    assert names.index("train") < names.index("train-mlp") < names.index("export-episodes") \
+        < names.index("evaluate") < names.index("evaluate-mlp")
+    argv = stages["train-mlp"].argv
+    assert argv[argv.index("--predictor") + 1] == "mlp" and argv[argv.index("--epochs") + 1] == "13"
+    assert argv[argv.index("--extra-data") + 1] == str(out / "data-planner")
+    assert not {"--messages", "--memory-update", "--mlp-width", "--masking"} & set(argv)  # WaG's flags stay out
+    evaluate = stages["evaluate-mlp"].argv
+    assert evaluate[evaluate.index("--model") + 1] == "mlp" and "--planner" not in evaluate
+    none = {s.name for s in pipeline_stages(ReproduceConfig(mlp_baseline_epochs=0), out)}
+    assert not {"train-mlp", "evaluate-mlp"} & none
 
 
 def test_no_derived_episodes_drops_their_stages_and_the_extra_data() -> None:

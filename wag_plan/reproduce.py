@@ -4,12 +4,14 @@ Stages run in order, each one an ordinary ``wag-plan`` command (so every
 figure can be rerun by hand): collect, data-stats, derive (planner-style
 episodes from the collected states) and its data-stats, train-encoder,
 encoder-report, encode (both datasets), train (on both), train-proposal,
-export-episodes, then the
-checkpoint folder is assembled and evaluated six ways (the published CEM
+the MLP baseline (train on both), export-episodes, then the
+checkpoint folder is assembled and evaluated seven ways (the published CEM
 protocol, the headline; CEM started from the proposal policy; the proposal
 policy alone, executing each plan whole and replanned every block; CEM from
-the policy in a trust region; and the oracle, the true simulator, with CEM from
-the policy: the planner's ceiling), and its ``provenance.json`` written.
+the policy in a trust region; the oracle, the true simulator, with CEM from
+the policy: the planner's ceiling; and the MLP baseline with the published
+CEM: the two-stage model a user might build instead, the pose encoder's slots
+read by a plain MLP), and its ``provenance.json`` written.
 
 Five predictor settings differ from the paper's PushT table, all measured
 (README, Results and World model): T_p = 5 (the planning horizon; with the
@@ -54,6 +56,8 @@ STAGES_FILE = "stages.json"
 PROVENANCE_FILE = "provenance.json"
 # What assemble_checkpoint copies into OUT/checkpoint, under the names the evaluator loads.
 ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
+# The MLP baseline's base rate (issue 32's probe); its other settings are `wag-plan train`'s MLP defaults.
+MLP_BASELINE_RATE = 1e-3
 # WaG's node as the paper has it, i.e. what `wag-plan train` uses when these flags are left out. The
 # train stage passes a node field only where it differs from this, so that runs made before the
 # fields existed keep their argv (and resume), and another predictor keeps its own width and rates.
@@ -135,6 +139,12 @@ class ReproduceConfig:
     proposal_width: int = 1024
     proposal_hidden_layers: int = 3
     proposal_horizon_conditioned: bool = True
+    # The plain MLP predictor on the same slots and data (`mlp.pt`, `evaluate --model mlp`), the baseline
+    # WaG is measured against: 3 x 512, one block, rate 1e-3 cosine to 0 (issue 32's probe recipe), 13
+    # epochs over both datasets (15.1 min on 2 cores); on the pose encoder's slots it planned with the
+    # published CEM at 82.7% where WaG planned at 68.7% (docs/EXPERIMENTS.md, "The two-stage baseline").
+    # 0 leaves it out.
+    mlp_baseline_epochs: int = 13
     trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     eval_episodes: int = 50
@@ -154,6 +164,8 @@ class ReproduceConfig:
                 (self.derived_episodes > 0 and self.derived_val_episodes == 0):
             raise ValueError(f"--derived-episodes >= 0 (0: none) and, with derived episodes, --derived-val-episodes "
                              f">= 1; got {self.derived_episodes} and {self.derived_val_episodes}")
+        if self.mlp_baseline_epochs < 0:
+            raise ValueError(f"--mlp-baseline-epochs >= 0 (0: no MLP baseline); got {self.mlp_baseline_epochs}")
         counts = {"--workers": self.workers, "--episodes": self.episodes, "--val-episodes": self.val_episodes,
                   "--episode-steps": self.episode_steps, "--predictor-epochs": self.predictor_epochs,
                   "--predictor-batch-size": self.predictor_batch_size, "--pred-len": self.pred_len,
@@ -237,6 +249,8 @@ def _paths(out: Path) -> dict[str, Path]:
         "encoder": out / "encoder.pt",
         "predictor_run": out / "predictor",
         "proposal_run": out / "proposal",
+        "mlp_run": out / "mlp",
+        "eval_mlp": out / "eval-mlp",
         "eval_cem_policy": out / "eval-cem-policy",
         "eval_policy": out / "eval-policy",
         "eval_policy_closed_loop": out / "eval-policy-closed-loop",
@@ -274,6 +288,16 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
               outputs=(p["derived_stats"],)),
         Stage("encode-derived", ["encode", "--data", str(p["derived"]), "--checkpoint", str(p["encoder"]),
                                  "--device", cfg.device], None, outputs=(p["derived"] / "slots",)),
+    ]
+    mlp_stages: list[Stage] = [] if cfg.mlp_baseline_epochs == 0 else [
+        Stage("train-mlp", ["train", "--data", str(p["data"]), "--predictor", "mlp", "--out", str(p["mlp_run"]),
+                            "--epochs", str(cfg.mlp_baseline_epochs), "--batch-size", str(cfg.predictor_batch_size),
+                            "--lr-predictor", str(MLP_BASELINE_RATE), "--lr-schedule", "cosine", "--lr-final", "0",
+                            "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
+                            "--seed", str(cfg.seed), "--no-progress",
+                            *(["--extra-data", str(p["derived"])] if derived_stages else [])],
+              "--resume", p["mlp_run"] / "last.pt", outputs=(p["mlp_run"],)),
+        evaluate_stage("evaluate-mlp", [], p["eval_mlp"], budget, model="mlp"),
     ]
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
@@ -316,9 +340,11 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                                  "--device", cfg.device, "--seed", str(cfg.seed), "--no-progress",
                                  *(["--horizon-conditioned"] if cfg.proposal_horizon_conditioned else [])],
               "--resume", p["proposal_run"] / "last.pt", outputs=(p["proposal_run"],)),
+        *mlp_stages[:1],
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None, outputs=(ckpt / "episodes.npz",)),
         evaluate_stage("evaluate", [], p["eval"], budget),
+        *mlp_stages[1:],
         evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
         evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
         evaluate_stage("evaluate-policy-closed-loop", ["--planner", "policy", "--execute-blocks", "1"],
@@ -401,6 +427,8 @@ def assemble_checkpoint(cfg: ReproduceConfig, out: Path) -> Path:
     for src, name in ((p["encoder"], ENCODER_FILE), (p["predictor_run"] / "best.pt", PREDICTOR_FILES[cfg.predictor]),
                       (p["proposal_run"] / "best.pt", PROPOSAL_FILE)):
         copy_file_atomic(src, ckpt / name)
+    if cfg.mlp_baseline_epochs:
+        copy_file_atomic(p["mlp_run"] / "best.pt", ckpt / PREDICTOR_FILES["mlp"])
     return ckpt
 
 
@@ -471,6 +499,9 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "evaluate_policy_closed_loop": results_summary(read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
         "evaluate_cem_policy_trust": results_summary(read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
         "evaluate_oracle_cem_policy": results_summary(read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
+        "mlp_baseline": None if cfg.mlp_baseline_epochs == 0 else {
+            "training_log": read_json(p["mlp_run"] / "log.json"),
+            "evaluate": results_summary(read_json(p["eval_mlp"] / "results.json") or {})},
     }
     path = p["checkpoint"] / PROVENANCE_FILE
     write_json_atomic(path, provenance)
@@ -597,6 +628,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    default=defaults.proposal_horizon_conditioned,
                    help="train the proposal policy with --horizon-conditioned (default on; --no-... for the "
                         "fixed 25-step policy)")
+    p.add_argument("--mlp-baseline-epochs", type=int, default=defaults.mlp_baseline_epochs,
+                   help="epochs of the MLP baseline on the same slots (mlp.pt, evaluated with the published CEM; "
+                        "0: none)")
     p.add_argument("--trust-region-weight", type=float, default=defaults.trust_region_weight,
                    help="--proposal-weight of the evaluate-cem-policy-trust stage")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(defaults.eval_seeds))
@@ -648,6 +682,7 @@ def _config_from_args(args: argparse.Namespace) -> ReproduceConfig:
                            proposal_epochs=args.proposal_epochs, proposal_width=args.proposal_width,
                            proposal_hidden_layers=args.proposal_hidden_layers,
                            proposal_horizon_conditioned=args.proposal_horizon_conditioned,
+                           mlp_baseline_epochs=args.mlp_baseline_epochs,
                            trust_region_weight=args.trust_region_weight,
                            eval_seeds=tuple(args.eval_seeds), eval_episodes=args.eval_episodes,
                            eval_samples=args.eval_samples, eval_iterations=args.eval_iterations,
