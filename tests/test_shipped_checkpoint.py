@@ -14,7 +14,7 @@ import pytest
 from wag_plan.cli import main
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "pusht"
-FILES = ("encoder.pt", "wag.pt", "proposal.pt", "episodes.npz", "provenance.json")
+FILES = ("encoder.pt", "wag.pt", "mlp.pt", "proposal.pt", "episodes.npz", "provenance.json")
 
 
 def test_checkpoint_is_complete_and_under_30_mb() -> None:
@@ -33,6 +33,8 @@ def test_weights_load_safely_and_belong_together() -> None:
     model = load_latent_model(CHECKPOINT, "wag", torch.device("cpu"))  # weights_only=True inside
     assert model.history_len == 3 and model.frameskip == 5 and model.action_dim == 10
     assert not model.observes_state, "the shipped encoder must read pixels, not the simulator state"
+    baseline = load_latent_model(CHECKPOINT, "mlp", torch.device("cpu"))  # the two-stage baseline, same slots
+    assert (baseline.frameskip, baseline.action_dim) == (5, 10)
 
 
 def test_provenance_records_how_it_was_made() -> None:
@@ -49,6 +51,12 @@ def test_provenance_records_how_it_was_made() -> None:
     # The published protocol is the headline: the default evaluate is CEM on seeds 0 1 2.
     assert provenance["evaluate"]["planner"] == "cem" and provenance["evaluate"]["planner_budget"] == "300/30/30"
     assert provenance["encoder"]["metrics"]["fg_ari"] > 0.5
+    # mlp.pt: trained on the same data and slots, evaluated with the same published CEM on the same episodes.
+    mlp = provenance["mlp_baseline"]
+    assert mlp["training_log"]["predictor_config"]["predictor"] == "mlp"
+    assert mlp["evaluate"]["model"] == "mlp" and mlp["evaluate"]["planner_budget"] == "300/30/30"
+    assert mlp["evaluate"]["protocol"] == provenance["evaluate"]["protocol"]
+    assert [s["seed"] for s in mlp["evaluate"]["seeds"]] == [s["seed"] for s in provenance["evaluate"]["seeds"]]
 
 
 def test_a_small_evaluate_runs_on_it(tmp_path: Path) -> None:

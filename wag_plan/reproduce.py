@@ -474,6 +474,12 @@ def results_summary(results: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in results.items() if k not in ("episodes", "records")}
 
 
+def mlp_baseline_provenance(run: Path, evaluation: Path) -> dict[str, Any]:
+    """provenance.json's ``mlp_baseline``: the MLP run's training log and its evaluation's summary."""
+    return {"training_log": read_json(run / "log.json"),
+            "evaluate": results_summary(read_json(evaluation / "results.json") or {})}
+
+
 def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: list[str]) -> Path:
     """OUT/checkpoint/provenance.json from the stage log and the stages' own JSON outputs."""
     p = _paths(out)
@@ -499,9 +505,7 @@ def write_provenance(cfg: ReproduceConfig, out: Path, log: StageLog, command: li
         "evaluate_policy_closed_loop": results_summary(read_json(p["eval_policy_closed_loop"] / "results.json") or {}),
         "evaluate_cem_policy_trust": results_summary(read_json(p["eval_cem_policy_trust"] / "results.json") or {}),
         "evaluate_oracle_cem_policy": results_summary(read_json(p["eval_oracle_cem_policy"] / "results.json") or {}),
-        "mlp_baseline": None if cfg.mlp_baseline_epochs == 0 else {
-            "training_log": read_json(p["mlp_run"] / "log.json"),
-            "evaluate": results_summary(read_json(p["eval_mlp"] / "results.json") or {})},
+        "mlp_baseline": None if cfg.mlp_baseline_epochs == 0 else mlp_baseline_provenance(p["mlp_run"], p["eval_mlp"]),
     }
     path = p["checkpoint"] / PROVENANCE_FILE
     write_json_atomic(path, provenance)
