@@ -141,8 +141,9 @@ class ReproduceConfig:
     proposal_horizon_conditioned: bool = True
     # The plain MLP predictor on the same slots and data (`mlp.pt`, `evaluate --model mlp`), the baseline
     # WaG is measured against: 3 x 512, one block, rate 1e-3 cosine to 0 (issue 32's probe recipe), 13
-    # epochs over both datasets (15.1 min on 2 cores); on the pose encoder's slots it planned with the
-    # published CEM at 82.7% where WaG planned at 68.7% (docs/EXPERIMENTS.md, "The two-stage baseline").
+    # epochs over both datasets (13.0 min on 2 cores); on the pose encoder's slots it planned with the
+    # published CEM at 74.0% / 70.0% (seeds 0-2 / 3-5) where WaG planned at 68.7% / 65.3% (docs/EXPERIMENTS.md,
+    # "The two-stage baseline").
     # 0 leaves it out.
     mlp_baseline_epochs: int = 13
     trust_region_weight: float = 3.0  # --proposal-weight of the cem-policy evaluation in a trust region
