@@ -167,6 +167,9 @@ def test_counts_below_one_are_refused_up_front() -> None:
         ReproduceConfig(derived_val_episodes=0)
     with pytest.raises(ValueError, match=r"--mlp-baseline-epochs >= 0 \(0: no MLP baseline\); got -1"):
         ReproduceConfig(mlp_baseline_epochs=-1)
+    with pytest.raises(ValueError, match=r"--predictor is one of \('wag', 'cjepa'\), got 'mlp'; the MLP is trained "
+                                         r"beside it as the baseline"):
+        ReproduceConfig(predictor="mlp")
 
 
 def test_the_mlp_baseline_trains_on_both_datasets_before_the_assembly_and_zero_epochs_drop_it() -> None:

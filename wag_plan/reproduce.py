@@ -56,6 +56,9 @@ STAGES_FILE = "stages.json"
 PROVENANCE_FILE = "provenance.json"
 # What assemble_checkpoint copies into OUT/checkpoint, under the names the evaluator loads.
 ASSEMBLED_FILES: tuple[str, ...] = (ENCODER_FILE, *PREDICTOR_FILES.values(), PROPOSAL_FILE)
+# The predictors the pipeline trains as its model; the MLP is trained beside them as the baseline, so
+# as the model itself it would only be trained twice (and mlp.pt written twice).
+REPRODUCE_PREDICTORS: tuple[str, ...] = ("wag", "cjepa")
 # The MLP baseline's base rate (issue 32's probe); its other settings are `wag-plan train`'s MLP defaults.
 MLP_BASELINE_RATE = 1e-3
 # WaG's node as the paper has it, i.e. what `wag-plan train` uses when these flags are left out. The
@@ -165,6 +168,9 @@ class ReproduceConfig:
                 (self.derived_episodes > 0 and self.derived_val_episodes == 0):
             raise ValueError(f"--derived-episodes >= 0 (0: none) and, with derived episodes, --derived-val-episodes "
                              f">= 1; got {self.derived_episodes} and {self.derived_val_episodes}")
+        if self.predictor not in REPRODUCE_PREDICTORS:
+            raise ValueError(f"--predictor is one of {REPRODUCE_PREDICTORS}, got {self.predictor!r}; the MLP is "
+                             f"trained beside it as the baseline (--mlp-baseline-epochs)")
         if self.mlp_baseline_epochs < 0:
             raise ValueError(f"--mlp-baseline-epochs >= 0 (0: no MLP baseline); got {self.mlp_baseline_epochs}")
         counts = {"--workers": self.workers, "--episodes": self.episodes, "--val-episodes": self.val_episodes,
@@ -600,7 +606,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--encoder-minutes", type=float, default=defaults.encoder_minutes)
     p.add_argument("--encoder-keep", choices=("best", "last"), default=defaults.encoder_keep,
                    help="encoder weights to use: the latest (default) or the best validation score")
-    p.add_argument("--predictor", choices=("wag", "cjepa"), default=defaults.predictor)
+    p.add_argument("--predictor", choices=REPRODUCE_PREDICTORS, default=defaults.predictor)
     p.add_argument("--predictor-epochs", type=int, default=defaults.predictor_epochs)
     p.add_argument("--predictor-batch-size", type=int, default=defaults.predictor_batch_size)
     p.add_argument("--predictor-minutes", type=float, default=defaults.predictor_minutes)
