@@ -48,6 +48,30 @@ def test_compare_refuses_other_episodes_and_other_files(tmp_path: Path, capsys) 
     assert main(["compare", str(a), str(tmp_path / "missing")]) == 2
 
 
+def _seed_results(path: Path, seed: int, successes: list[bool]) -> Path:
+    records = [{"seed": seed, "index": i, "start_row": 10 * i, "goal_row": 10 * i + 25,
+                "start_state": [100.0, 200.0, 0.5], "success": ok} for i, ok in enumerate(successes)]
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "results.json").write_text(json.dumps({"kind": "wag_plan_evaluation", "records": records}))
+    return path
+
+
+def test_compare_pools_other_seeds_into_one_test_and_refuses_an_episode_twice(tmp_path: Path, capsys) -> None:
+    a0 = _seed_results(tmp_path / "a0", 0, [True, False, True])
+    b0 = _seed_results(tmp_path / "b0", 0, [False, True, True])
+    a3, b3 = _seed_results(tmp_path / "a3", 3, [True, True]), _seed_results(tmp_path / "b3", 3, [False, False])
+    c = compare([a0, a3], [b0, b3])
+    assert (c.episodes, c.successes_a, c.successes_b, c.only_a, c.only_b) == (5, 4, 2, 3, 1)
+    assert c.p_value == pytest.approx(sign_test_p_value(3, 1))
+    assert main(["compare", str(a0), str(b0), "--also", str(a3), str(b3)]) == 0
+    out = capsys.readouterr().out
+    assert f"A {a0} + {a3}: 4 of 5 solved" in out and "A alone solved 3, B alone 1 of 5 paired episodes" in out
+    with pytest.raises(ValueError, match="episodes already pooled"):
+        compare([a0, a0], [b0, b3])
+    with pytest.raises(ValueError, match="hold different episodes"):
+        compare([a0, a3], [b0])
+
+
 def _record(block_move_px: float, success: bool) -> dict:
     start = [100.0, 100.0, 250.0, 250.0, 0.3]
     goal = [400.0, 400.0, 250.0 + 0.6 * block_move_px, 250.0 - 0.8 * block_move_px, 2.0]  # agent far: ignored

@@ -6,6 +6,10 @@ where they disagree, not by the spread over seeds: of the ``n`` discordant
 episodes, A alone solved ``a`` and B alone ``b``; under "equally good" each
 discordant episode is A's with probability 1/2, and the exact two-sided sign
 test (McNemar's exact test) gives the p-value of a split at least as uneven.
+
+``--also A2 B2`` (repeatable) pools more pairs of evaluations into the same test, e.g. the
+held-out seeds beside seeds 0 1 2: ``wag-plan compare A B --also A345 B345``. Each side's
+files must hold distinct episodes, and both sides the same ones.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from wag_plan.evaluation.report.summary import DIFFICULTY_BINS, block_goal_distance, difficulty_bin
 
@@ -56,12 +60,27 @@ def _records(path: Path) -> dict[tuple[Any, ...], dict[str, Any]]:
     return {(*(r[k] for k in _EPISODE_KEY), *r["start_state"]): r for r in records}
 
 
-def compare(a: Path, b: Path) -> PairedComparison:
-    """Pair the episodes of results ``a`` and ``b``; refuse unless they hold the same episodes."""
-    records_a, records_b = _records(a), _records(b)
+def _pooled_records(paths: Sequence[Path]) -> dict[tuple[Any, ...], dict[str, Any]]:
+    """The records of several results files, refused if one episode is in two of them."""
+    pooled: dict[tuple[Any, ...], dict[str, Any]] = {}
+    for path in paths:
+        records = _records(path)
+        if set(records) & set(pooled):
+            raise ValueError(f"{path} holds {len(set(records) & set(pooled))} episodes already pooled from "
+                             f"{[str(p) for p in paths]}: pool evaluations of different seeds or episodes")
+        pooled.update(records)
+    return pooled
+
+
+def compare(a: Path | Sequence[Path], b: Path | Sequence[Path]) -> PairedComparison:
+    """Pair the episodes of results ``a`` and ``b`` (each one results file or several, pooled); refuse
+    unless both sides hold the same episodes."""
+    paths_a, paths_b = ([a] if isinstance(a, Path) else list(a)), ([b] if isinstance(b, Path) else list(b))
+    records_a, records_b = _pooled_records(paths_a), _pooled_records(paths_b)
     if set(records_a) != set(records_b):
-        raise ValueError(f"{a} and {b} hold different episodes ({len(set(records_a) ^ set(records_b))} not in "
-                         "both): a paired comparison needs the same seeds, --episodes and episodes file")
+        names_a, names_b = " + ".join(map(str, paths_a)), " + ".join(map(str, paths_b))
+        raise ValueError(f"{names_a} and {names_b} hold different episodes ({len(set(records_a) ^ set(records_b))} "
+                         "not in both): a paired comparison needs the same seeds, --episodes and episodes file")
     ra = {k: bool(r["success"]) for k, r in records_a.items()}
     rb = {k: bool(records_b[k]["success"]) for k in ra}
     only_a = sum(ra[k] and not rb[k] for k in ra)
@@ -76,8 +95,10 @@ def compare(a: Path, b: Path) -> PairedComparison:
 
 
 def _run(args: argparse.Namespace) -> int:
-    c = compare(args.a, args.b)
-    print(f"A {args.a}: {c.successes_a} of {c.episodes} solved\nB {args.b}: {c.successes_b} of {c.episodes} solved")
+    paths_a, paths_b = [args.a, *(a for a, _ in args.also)], [args.b, *(b for _, b in args.also)]
+    c = compare(paths_a, paths_b)
+    print(f"A {' + '.join(map(str, paths_a))}: {c.successes_a} of {c.episodes} solved\n"
+          f"B {' + '.join(map(str, paths_b))}: {c.successes_b} of {c.episodes} solved")
     if c.by_difficulty:
         print("by goal difficulty (A / B of n): " + ", ".join(
             f"{name} {sa} / {sb} of {n}" for name, (n, sa, sb) in c.by_difficulty.items()))
@@ -91,4 +112,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("a", type=Path, help="results.json (or the --out folder) of one `wag-plan evaluate`")
     p.add_argument("b", type=Path, help="the other, on the same seeds and episodes")
+    p.add_argument("--also", nargs=2, type=Path, action="append", default=[], metavar=("A2", "B2"),
+                   help="another pair of evaluations (other seeds) pooled into the same test; repeatable")
     p.set_defaults(func=_run)
