@@ -11,8 +11,8 @@ from wag_plan.evaluation.report.compare import compare, sign_test_p_value
 from wag_plan.evaluation.report.summary import DIFFICULTY_BINS, by_difficulty, difficulty_bin, format_difficulty
 
 
-def _results(path: Path, successes: list[bool], start_x: float = 100.0) -> Path:
-    records = [{"seed": 0, "index": i, "start_row": 10 * i, "goal_row": 10 * i + 25,
+def _results(path: Path, successes: list[bool], start_x: float = 100.0, seed: int = 0) -> Path:
+    records = [{"seed": seed, "index": i, "start_row": 10 * i, "goal_row": 10 * i + 25,
                 "start_state": [start_x, 200.0, 0.5], "success": ok} for i, ok in enumerate(successes)]
     path.mkdir(parents=True, exist_ok=True)
     (path / "results.json").write_text(json.dumps({"kind": "wag_plan_evaluation", "records": records}))
@@ -48,19 +48,11 @@ def test_compare_refuses_other_episodes_and_other_files(tmp_path: Path, capsys) 
     assert main(["compare", str(a), str(tmp_path / "missing")]) == 2
 
 
-def _seed_results(path: Path, seed: int, successes: list[bool]) -> Path:
-    records = [{"seed": seed, "index": i, "start_row": 10 * i, "goal_row": 10 * i + 25,
-                "start_state": [100.0, 200.0, 0.5], "success": ok} for i, ok in enumerate(successes)]
-    path.mkdir(parents=True, exist_ok=True)
-    (path / "results.json").write_text(json.dumps({"kind": "wag_plan_evaluation", "records": records}))
-    return path
-
-
 def test_compare_pools_other_seeds_into_one_test_and_refuses_an_episode_twice(tmp_path: Path, capsys) -> None:
-    a0 = _seed_results(tmp_path / "a0", 0, [True, False, True])
-    b0 = _seed_results(tmp_path / "b0", 0, [False, True, True])
-    a3, b3 = _seed_results(tmp_path / "a3", 3, [True, True]), _seed_results(tmp_path / "b3", 3, [False, False])
+    a0, b0 = _results(tmp_path / "a0", [True, False, True]), _results(tmp_path / "b0", [False, True, True])
+    a3, b3 = _results(tmp_path / "a3", [True, True], seed=3), _results(tmp_path / "b3", [False, False], seed=3)
     c = compare([a0, a3], [b0, b3])
+    assert compare(str(a0), str(b0)).episodes == 3  # one path given as a str is one file, not characters
     assert (c.episodes, c.successes_a, c.successes_b, c.only_a, c.only_b) == (5, 4, 2, 3, 1)
     assert c.p_value == pytest.approx(sign_test_p_value(3, 1))
     assert main(["compare", str(a0), str(b0), "--also", str(a3), str(b3)]) == 0

@@ -296,16 +296,16 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
         Stage("encode-derived", ["encode", "--data", str(p["derived"]), "--checkpoint", str(p["encoder"]),
                                  "--device", cfg.device], None, outputs=(p["derived"] / "slots",)),
     ]
-    mlp_stages: list[Stage] = [] if cfg.mlp_baseline_epochs == 0 else [
+    with_mlp = cfg.mlp_baseline_epochs > 0
+    train_mlp: list[Stage] = [] if not with_mlp else [
         Stage("train-mlp", ["train", "--data", str(p["data"]), "--predictor", "mlp", "--out", str(p["mlp_run"]),
                             "--epochs", str(cfg.mlp_baseline_epochs), "--batch-size", str(cfg.predictor_batch_size),
                             "--lr-predictor", str(MLP_BASELINE_RATE), "--lr-schedule", "cosine", "--lr-final", "0",
                             "--max-minutes", str(cfg.predictor_minutes), "--device", cfg.device,
                             "--seed", str(cfg.seed), "--no-progress",
                             *(["--extra-data", str(p["derived"])] if derived_stages else [])],
-              "--resume", p["mlp_run"] / "last.pt", outputs=(p["mlp_run"],)),
-        evaluate_stage("evaluate-mlp", [], p["eval_mlp"], budget, model="mlp"),
-    ]
+              "--resume", p["mlp_run"] / "last.pt", outputs=(p["mlp_run"],))]
+    evaluate_mlp = [evaluate_stage("evaluate-mlp", [], p["eval_mlp"], budget, model="mlp")] if with_mlp else []
     return [
         Stage("collect", ["collect", "--out", str(p["data"]), "--workers", str(cfg.workers),
                           "--seed", str(cfg.seed), "--episodes", str(cfg.episodes),
@@ -347,11 +347,11 @@ def pipeline_stages(cfg: ReproduceConfig, out: Path) -> list[Stage]:
                                  "--device", cfg.device, "--seed", str(cfg.seed), "--no-progress",
                                  *(["--horizon-conditioned"] if cfg.proposal_horizon_conditioned else [])],
               "--resume", p["proposal_run"] / "last.pt", outputs=(p["proposal_run"],)),
-        *mlp_stages[:1],
+        *train_mlp,
         Stage("export-episodes", ["export-episodes", "--data", str(p["data"]),
                                   "--out", str(ckpt / "episodes.npz")], None, outputs=(ckpt / "episodes.npz",)),
         evaluate_stage("evaluate", [], p["eval"], budget),
-        *mlp_stages[1:],
+        *evaluate_mlp,
         evaluate_stage("evaluate-cem-policy", ["--planner", "cem-policy"], p["eval_cem_policy"], budget),
         evaluate_stage("evaluate-policy", ["--planner", "policy"], p["eval_policy"], []),  # no search, no budget
         evaluate_stage("evaluate-policy-closed-loop", ["--planner", "policy", "--execute-blocks", "1"],

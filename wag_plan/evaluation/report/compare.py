@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -65,17 +66,20 @@ def _pooled_records(paths: Sequence[Path]) -> dict[tuple[Any, ...], dict[str, An
     pooled: dict[tuple[Any, ...], dict[str, Any]] = {}
     for path in paths:
         records = _records(path)
-        if set(records) & set(pooled):
-            raise ValueError(f"{path} holds {len(set(records) & set(pooled))} episodes already pooled from "
+        repeated = set(records) & set(pooled)
+        if repeated:
+            raise ValueError(f"{path} holds {len(repeated)} episodes already pooled from "
                              f"{[str(p) for p in paths]}: pool evaluations of different seeds or episodes")
         pooled.update(records)
     return pooled
 
 
-def compare(a: Path | Sequence[Path], b: Path | Sequence[Path]) -> PairedComparison:
+def compare(a: str | os.PathLike | Sequence[str | os.PathLike],
+            b: str | os.PathLike | Sequence[str | os.PathLike]) -> PairedComparison:
     """Pair the episodes of results ``a`` and ``b`` (each one results file or several, pooled); refuse
     unless both sides hold the same episodes."""
-    paths_a, paths_b = ([a] if isinstance(a, Path) else list(a)), ([b] if isinstance(b, Path) else list(b))
+    # One path (str or Path) or several: a str must not be taken for a sequence of characters.
+    paths_a, paths_b = [[Path(x)] if isinstance(x, (str, os.PathLike)) else [Path(p) for p in x] for x in (a, b)]
     records_a, records_b = _pooled_records(paths_a), _pooled_records(paths_b)
     if set(records_a) != set(records_b):
         names_a, names_b = " + ".join(map(str, paths_a)), " + ".join(map(str, paths_b))
