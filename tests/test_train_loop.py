@@ -212,3 +212,36 @@ def test_max_episodes_is_logged_and_a_resume_must_keep_it(data_dir: Path, tmp_pa
     assert json.loads((out / "log.json").read_text())["data"]["max_episodes"] == 3
     assert main([*args, "--epochs", "2", "--max-episodes", "2", "--resume"]) == 2
     assert "'max_episodes': (3, 2)" in capsys.readouterr().err
+
+
+def test_bfloat16_training_learns_keeps_float32_weights_and_resumes_only_in_its_precision(
+        data_dir: Path, tmp_path: Path) -> None:
+    fp32 = train(_options(data_dir, tmp_path / "fp32", epochs=2, lr_predictor=2e-3, lr_proprio=2e-3))
+    bf16 = train(_options(data_dir, tmp_path / "bf16", epochs=2, lr_predictor=2e-3, lr_proprio=2e-3,
+                          precision="bfloat16"))
+    saved = torch.load(tmp_path / "bf16" / "last.pt", weights_only=True)
+    assert saved["training"]["train_config"]["precision"] == "bfloat16"
+    assert all(t.dtype == torch.float32 for t in saved["state_dict"].values() if t.is_floating_point())
+    # Autocast really ran: the same seed and batches give other weights than float32's ...
+    fp32_weights = torch.load(tmp_path / "fp32" / "last.pt", weights_only=True)["state_dict"]
+    assert any(not torch.equal(fp32_weights[k], v) for k, v in saved["state_dict"].items())
+    # ... and learn as far, within a loose margin (the validation itself runs in float32).
+    assert bf16.history[-1]["val_loss"] < 1.2 * fp32.history[-1]["val_loss"]
+    assert bf16.history[-1]["val_loss"] < bf16.history[0]["val_loss"] * 1.05
+    with pytest.raises(ValueError, match="different config"):
+        train(_options(data_dir, tmp_path / "bf16", epochs=2, resume=True))
+
+
+def test_a_run_saved_before_precision_existed_resumes_as_float32(data_dir: Path, tmp_path: Path) -> None:
+    train(_options(data_dir, tmp_path / "old", epochs=1))
+    path = tmp_path / "old" / "last.pt"
+    checkpoint = torch.load(path, weights_only=True)
+    del checkpoint["training"]["train_config"]["precision"]
+    torch.save(checkpoint, path)
+    resumed = train(_options(data_dir, tmp_path / "old", epochs=2, resume=True))
+    assert len(resumed.history) == 2
+
+
+def test_an_unknown_precision_is_refused_by_name() -> None:
+    with pytest.raises(ValueError, match="precision must be one of"):
+        TrainConfig(precision="float16")

@@ -15,7 +15,7 @@ from typing import Any
 
 from wag_plan.model.config import (ACTION_EDGES, ATTENTION_KINDS, BEYOND_HORIZON, GRAPH_KINDS, MASK_SCOPES, MASKING_KINDS,
                                    MEMORY_UPDATES, MESSAGE_KINDS, CJepaConfig, MlpConfig, PredictorConfig, WagConfig)
-from wag_plan.training.config import LR_SCHEDULES, TrainConfig
+from wag_plan.training.config import LR_SCHEDULES, PRECISIONS, TrainConfig
 from wag_plan.training.loop import TrainOptions, train
 
 # flag destination -> config field, per predictor
@@ -34,7 +34,7 @@ _MLP_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip":
 _PREDICTORS: dict[str, tuple[dict[str, str], type]] = {
     "wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig), "mlp": (_MLP_FLAGS, MlpConfig)}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
-                "seed", "lr_schedule", "lr_final")
+                "seed", "lr_schedule", "lr_final", "precision")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -93,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "x its base at the end of --epochs")
     t.add_argument("--lr-final", type=float, default=defaults.lr_final,
                    help="cosine only: the last step's rate as a fraction of the base rate")
+    t.add_argument("--precision", choices=PRECISIONS, default=defaults.precision,
+                   help="bfloat16: forward and backward under bfloat16 autocast, weights and validation in "
+                        "float32; faster on GPUs and on CPUs with AVX512-BF16 or AMX, slower on others")
 
     m = p.add_argument_group("model (WagConfig / CJepaConfig / MlpConfig; left out = the config default)")
     m.add_argument("--history-len", type=int, help="T_h")

@@ -9,6 +9,8 @@ from typing import Any, Literal
 
 LrSchedule = Literal["constant", "cosine"]
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
+Precision = Literal["float32", "bfloat16"]
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
 
 # Fields that may change between a run and its --resume (they do not change what was computed so far).
 # With a cosine schedule the epoch count sets every step's learning rate, so it may not change then.
@@ -24,7 +26,9 @@ class TrainConfig:
     the first step to ``lr_final`` times it at the end of epoch ``epochs`` (so a
     run ends at a small rate and its last epochs settle instead of wandering).
     Gradients are clipped to norm ``grad_clip`` (0 = off) against the rare spike
-    of a recurrent model."""
+    of a recurrent model. ``precision="bfloat16"`` runs the training forward and backward under
+    bfloat16 autocast (weights, optimiser state, validation and checkpoints stay float32): on a CPU
+    with AVX512-BF16 or AMX, or a GPU, a wide WaG trains faster (docs/EXPERIMENTS.md); on other CPUs slower."""
 
     epochs: int = 30
     batch_size: int = 256
@@ -36,6 +40,7 @@ class TrainConfig:
     seed: int = 0
     lr_schedule: LrSchedule = "constant"
     lr_final: float = 0.1  # cosine only: the last step's rate, as a fraction of the base rate
+    precision: Precision = "float32"
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -47,6 +52,8 @@ class TrainConfig:
             raise ValueError("weight_decay and grad_clip must be >= 0")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0.0 <= self.lr_final <= 1.0:
             raise ValueError(f"lr_final is a fraction of the base rate, in [0, 1]; got {self.lr_final}")
 

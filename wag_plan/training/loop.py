@@ -195,7 +195,8 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
         shard = ctx.shard(len(ids), seeded_generator(_TAG_STEP, cfg.seed, epoch, step))
         # Set from (epoch, step) alone, so a resumed run follows the same schedule with no state.
         set_learning_rates(optimizer, cfg, cfg.lr_factor(epoch, step, len(batches)))
-        parts = wrapped(windows.batch(ids[lo:hi]).to(ctx.device), shard)
+        with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+            parts = wrapped(windows.batch(ids[lo:hi]).to(ctx.device), shard)
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         if cfg.grad_clip > 0:
@@ -219,8 +220,9 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     # As loaded: a field the checkpoint predates takes its default, as it does in the model.
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
     check_resumable_checkpoint(path, checkpoint, encoder_hash, stats)
-    # Runs saved before the schedule existed trained at constant rates.
-    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, **checkpoint["training"]["train_config"]}
+    # Runs saved before the schedule existed trained at constant rates, before --precision in float32.
+    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, "precision": "float32",
+             **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
     sources = dict(checkpoint["training"].get("sources", replace(options, extra_data=(), init_from=None).sources()))
