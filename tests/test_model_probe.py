@@ -44,10 +44,14 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
     rows = frame_rows(starts, 6, 5)
     by_hand = ((slots[rows[:, 3:], 2] - slots[rows[:, 2:3], 2]) ** 2).mean()
     assert 0.3 * by_hand < result["tokens"]["block"]["copy_mse"] < 3 * by_hand
-    assert "tokens that ignore the actions: none" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "tokens that ignore the actions: none" in printed
     # Pose errors at every future step; the last is the one the last-step table reports.
     by_step = result["poses_by_step"]
-    assert set(by_step) == {"encoder", "predicted", "copy"}
+    assert set(by_step) == {"encoder", "predicted", "copy", "predicted_at_start"}
+    # From an episode start's history the model sees other inputs, so it predicts other poses.
+    assert by_step["predicted_at_start"] != by_step["predicted"]
+    assert "from an episode start's history" in printed
     for name, rows in by_step.items():
         assert len(rows) == result["config"]["pred_len"] and rows[-1] == result["poses_at_last_step"][name]
     assert by_step["copy"][0] != by_step["copy"][-1]  # each step is read against its own frame

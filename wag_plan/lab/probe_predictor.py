@@ -19,7 +19,9 @@ last future frame it reports the median agent / block error (px), the block
 angle error (rad) and the fraction the success criterion would accept, read
 from the TRUE slots (the encoder's precision, a floor for planning), the
 predicted ones and the copied last history frame; ``poses_by_step`` holds the
-same at every future step (how fast the prediction falls behind).
+same at every future step (how fast the prediction falls behind). ``predicted_at_start``: the
+same rollout from the history an evaluation episode's first plan sees (T_h - 1 frames lost to the
+start: the first frame repeated, zero actions; ``wag_plan.training.history_padding``).
 
 Graph (WaG only): which tokens each token hears. For every receiving token,
 the share of (window, step) pairs in which each other token is among its
@@ -99,6 +101,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     from wag_plan.model import load_predictor
     from wag_plan.encoders.pose_readout import errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache
+    from wag_plan.training.history_padding import pad_history
 
     loaded = load_predictor(predictor_path)
     model, cfg = loaded.predictor.eval(), loaded.predictor.config
@@ -114,6 +117,10 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     permutation = torch.from_numpy(rng.permutation(n))
     recorded = model.rollout(*history, future_actions)
     shuffled = model.rollout(*history, future_actions[permutation])
+    # The history of an evaluation episode's first plan: T_h - 1 frames lost to the episode's start.
+    zero_block = torch.from_numpy(loaded.stats.normalize_actions(np.zeros(cfg.action_dim, dtype=np.float32)))
+    from_start = pad_history(batch, torch.full((n,), th - 1), zero_block)
+    at_start = model.rollout(*from_start.rollout_inputs(th)[:3], future_actions)
     true_slots, true_proprio = batch.slots[:, th:], batch.proprio[:, th:]
     copy_slots = batch.slots[:, th - 1:th].expand_as(true_slots)
     copy_proprio = batch.proprio[:, th - 1:th].expand_as(true_proprio)
@@ -135,7 +142,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                                            readout_ridge)
     states = future_states(Path(data_dir), split, split_windows.starts[window_ids], th, cfg.pred_len, cfg.frameskip)
     sources = {"encoder": (true_slots, true_proprio), "predicted": (recorded.slots, recorded.proprio),
-               "copy": (copy_slots, copy_proprio)}
+               "copy": (copy_slots, copy_proprio), "predicted_at_start": (at_start.slots, at_start.proprio)}
     # by_step[name][k]: the errors k + 1 blocks ahead; the planner's cost reads the last (or the best) step.
     by_step = {name: errors_by_step(readout, s_.numpy(), p_.numpy(), states) for name, (s_, p_) in sources.items()}
     poses = {name: rows[-1] for name, rows in by_step.items()}
@@ -170,6 +177,10 @@ def _run(args: argparse.Namespace) -> int:
               f"{by_step['encoder'][k]['block_px']:6.1f} px, within success "
               f"{by_step['predicted'][k]['within_success']:.1%} / {by_step['copy'][k]['within_success']:.1%} / "
               f"{by_step['encoder'][k]['within_success']:.1%}")
+    if steps and result["config"]["history_len"] > 1:
+        row = by_step["predicted_at_start"]
+        print("the block k blocks ahead from an episode start's history (the first frame repeated, zero actions; "
+              "median px): " + ", ".join(f"k = {k + 1}: {row[k]['block_px']:.1f}" for k in range(steps)))
     for phase, receivers in result.get("neighbour_shares", {}).items():
         names = list(receivers) + ["action"]
         print(f"share of {phase} steps in which the column token is a neighbour of the row token:")

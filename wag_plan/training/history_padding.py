@@ -1,0 +1,45 @@
+"""Training windows whose history looks like the start of an evaluation episode.
+
+At an episode's start the planner has one real frame, and the evaluation fills the history the
+model wants the way ``wag_plan/evaluation/loop.py`` documents: the missing frames repeat the first
+real one and the missing action blocks are the zero relative action ("the agent stood still").
+With the published CEM three plan calls in four are made from such a history (201 calls for 150
+episodes, the first of each padded), yet a predictor that reads T_h > 1 frames never meets one in
+the expert's windows, where the agent is always moving. ``TrainConfig.history_padding`` pads that
+share of each batch's windows the same way, at a random depth.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from wag_plan.model.rollout import WindowBatch
+
+
+def draw_padding(batch: int, history_len: int, share: float, generator: torch.Generator) -> Tensor:
+    """How many history frames each window loses: (batch,) int64, 0 for a share ``1 - share`` of
+    the windows, else uniform in 1 .. T_h - 1 (the evaluation's first plan loses T_h - 1, a
+    replanned one at t = 5 env steps loses 1)."""
+    if history_len < 2 or share <= 0.0:
+        return torch.zeros(batch, dtype=torch.int64)
+    padded = torch.rand(batch, generator=generator) < share
+    depth = torch.randint(1, history_len, (batch,), generator=generator)
+    return torch.where(padded, depth, torch.zeros_like(depth))
+
+
+def pad_history(window: WindowBatch, padding: Tensor, zero_block: Tensor) -> WindowBatch:
+    """The window with its ``padding[i]`` oldest frames replaced by a copy of frame ``padding[i]``
+    (slots and proprio) and the blocks between them by ``zero_block``, the zero relative action
+    as the model's statistics z-score it (10,). padding: (batch,) int64 in 0 .. T_h - 1; the
+    frames from ``padding[i]`` on and every later block are unchanged."""
+    first_real = padding.clamp(min=0)
+    rows = torch.arange(padding.shape[0])
+    slots, proprio, actions = window.slots.clone(), window.proprio.clone(), window.actions.clone()
+    kept_slots, kept_proprio = window.slots[rows, first_real], window.proprio[rows, first_real]
+    for j in range(int(padding.max().item()) if padding.numel() else 0):
+        lost = padding > j  # frame j and block j (frame j -> j + 1) lie before the first real frame
+        slots[:, j] = torch.where(lost[:, None, None], kept_slots, slots[:, j])
+        proprio[:, j] = torch.where(lost[:, None], kept_proprio, proprio[:, j])
+        actions[:, j] = torch.where(lost[:, None], zero_block.to(actions), actions[:, j])
+    return WindowBatch(slots, proprio, actions)
