@@ -246,15 +246,3 @@ def test_an_unknown_precision_is_refused_by_name() -> None:
     with pytest.raises(ValueError, match="precision must be one of"):
         TrainConfig(precision="float16")
 
-
-def test_history_padding_trains_is_recorded_and_a_resume_must_keep_it(data_dir: Path, tmp_path: Path) -> None:
-    plain = train(_options(data_dir, tmp_path / "plain", epochs=1))
-    padded = train(_options(data_dir, tmp_path / "padded", epochs=1, history_padding=0.5))
-    saved = torch.load(tmp_path / "padded" / "last.pt", weights_only=True)
-    assert saved["training"]["train_config"]["history_padding"] == 0.5
-    assert padded.history[0]["train_loss"] != plain.history[0]["train_loss"]  # the windows did change
-    assert math.isfinite(padded.history[0]["val_loss"])
-    with pytest.raises(ValueError, match="different config"):
-        train(_options(data_dir, tmp_path / "padded", epochs=1, resume=True))
-    with pytest.raises(ValueError, match="history_padding is a share"):
-        TrainConfig(history_padding=1.5)

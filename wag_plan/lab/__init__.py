@@ -5,6 +5,7 @@ stage a user runs to train or evaluate a model:
 
 - exploitation.py    ``check-exploitation``: does the planner beat the recorded actions only in the model?
 - probe_predictor.py ``probe-predictor``: does the predictor's rollout follow the actions it is given?
+  (start_history.py: a window's history as an evaluation episode's start gives it)
 - cost_trace.py      ``plot-costs``: the planner's cost over its iterations, from results.json files
 - pose_fit.py        ``fit-pose-readout``: the readouts of the pose cost (``evaluate --cost pose``)
 - dagger.py, labels.py ``label-proposal``, ``label-fit``: DAgger labels for the proposal policy

@@ -21,7 +21,7 @@ from the TRUE slots (the encoder's precision, a floor for planning), the
 predicted ones and the copied last history frame; ``poses_by_step`` holds the
 same at every future step (how fast the prediction falls behind). ``predicted_at_start``: the
 same rollout from the history an evaluation episode's first plan sees (T_h - 1 frames lost to the
-start: the first frame repeated, zero actions; ``wag_plan.training.history_padding``).
+start: the first frame repeated, zero actions; ``wag_plan.lab.start_history``).
 
 Graph (WaG only): which tokens each token hears. For every receiving token,
 the share of (window, step) pairs in which each other token is among its
@@ -101,7 +101,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     from wag_plan.model import load_predictor
     from wag_plan.encoders.pose_readout import errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache
-    from wag_plan.training.history_padding import pad_history
+    from wag_plan.lab.start_history import pad_history
 
     loaded = load_predictor(predictor_path)
     model, cfg = loaded.predictor.eval(), loaded.predictor.config

@@ -34,7 +34,7 @@ _MLP_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip":
 _PREDICTORS: dict[str, tuple[dict[str, str], type]] = {
     "wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig), "mlp": (_MLP_FLAGS, MlpConfig)}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
-                "seed", "lr_schedule", "lr_final", "precision", "history_padding")
+                "seed", "lr_schedule", "lr_final", "precision")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -93,9 +93,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "x its base at the end of --epochs")
     t.add_argument("--lr-final", type=float, default=defaults.lr_final,
                    help="cosine only: the last step's rate as a fraction of the base rate")
-    t.add_argument("--history-padding", type=float, default=defaults.history_padding, metavar="SHARE",
-                   help="pad this share of each batch's windows as at an evaluation episode's start (the "
-                        "first real frame repeated, zero actions before it); 0: recorded histories only")
     t.add_argument("--precision", choices=PRECISIONS, default=defaults.precision,
                    help="bfloat16: forward and backward under bfloat16 autocast, weights and validation in "
                         "float32; faster on GPUs and on CPUs with AVX512-BF16 or AMX, slower on others")

@@ -41,9 +41,6 @@ class TrainConfig:
     lr_schedule: LrSchedule = "constant"
     lr_final: float = 0.1  # cosine only: the last step's rate, as a fraction of the base rate
     precision: Precision = "float32"
-    # The share of each batch's windows whose history is padded as at an evaluation episode's start
-    # (wag_plan/training/history_padding.py); 0 trains on the recorded histories only.
-    history_padding: float = 0.0
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -55,8 +52,6 @@ class TrainConfig:
             raise ValueError("weight_decay and grad_clip must be >= 0")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if not 0.0 <= self.history_padding <= 1.0:
-            raise ValueError(f"history_padding is a share of the windows, in [0, 1]; got {self.history_padding}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0.0 <= self.lr_final <= 1.0:

@@ -35,11 +35,10 @@ from wag_plan.training.data import (INIT_FROM_STATS_RTOL, MixedWindows, SplitWin
                                     resolve_slots_hash)
 from wag_plan.training.distributed import (Distributed, epoch_batches, init_distributed, shard_bounds,
                                            shutdown_distributed, validation_batches)
-from wag_plan.training.history_padding import draw_padding, pad_history
 from wag_plan.training.logs import write_logs
 
 # Tags that keep the derived seeds of different uses apart.
-_TAG_STEP, _TAG_VALIDATION, _TAG_TORCH, _TAG_PADDING = 1, 2, 3, 4
+_TAG_STEP, _TAG_VALIDATION, _TAG_TORCH = 1, 2, 3
 
 
 def derived_seed(*parts: int) -> int:
@@ -182,9 +181,8 @@ def set_learning_rates(optimizer: torch.optim.Optimizer, cfg: TrainConfig, facto
 
 def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.optim.Optimizer,
                  windows: SplitWindows | MixedWindows, cfg: TrainConfig, epoch: int, ctx: Distributed,
-                 budget: _Budget, progress: bool, zero_block: Tensor) -> tuple[list[float], int, bool]:
-    """One pass over the epoch's batches. Returns mean losses, batches done, whether cut short.
-    zero_block: (10,) the zero relative action block, z-scored, for ``cfg.history_padding``."""
+                 budget: _Budget, progress: bool) -> tuple[list[float], int, bool]:
+    """One pass over the epoch's batches. Returns mean losses, batches done, whether cut short."""
     model.train()
     torch.manual_seed(derived_seed(_TAG_TORCH, cfg.seed, epoch, ctx.rank))
     batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch)
@@ -197,14 +195,8 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
         shard = ctx.shard(len(ids), seeded_generator(_TAG_STEP, cfg.seed, epoch, step))
         # Set from (epoch, step) alone, so a resumed run follows the same schedule with no state.
         set_learning_rates(optimizer, cfg, cfg.lr_factor(epoch, step, len(batches)))
-        window = windows.batch(ids[lo:hi])
-        if cfg.history_padding > 0:
-            # Drawn for the whole global batch, so a window's padding does not depend on the world size.
-            padding = draw_padding(len(ids), model.config.history_len, cfg.history_padding,
-                                   seeded_generator(_TAG_PADDING, cfg.seed, epoch, step))
-            window = pad_history(window, padding[lo:hi], zero_block)
         with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
-            parts = wrapped(window.to(ctx.device), shard)
+            parts = wrapped(windows.batch(ids[lo:hi]).to(ctx.device), shard)
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         if cfg.grad_clip > 0:
@@ -228,10 +220,9 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     # As loaded: a field the checkpoint predates takes its default, as it does in the model.
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
     check_resumable_checkpoint(path, checkpoint, encoder_hash, stats)
-    # Runs saved before the schedule existed trained at constant rates, before --precision in float32,
-    # before --history-padding on the recorded histories.
+    # Runs saved before the schedule existed trained at constant rates, before --precision in float32.
     saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, "precision": "float32",
-             "history_padding": 0.0, **checkpoint["training"]["train_config"]}
+             **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
     sources = dict(checkpoint["training"].get("sources", replace(options, extra_data=(), init_from=None).sources()))
@@ -338,11 +329,10 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
     spent = bool(history) and budget.exhausted()
     stopped_early = spent and len(history) < cfg.epochs
     last_epoch = start_epoch - 1 if spent else cfg.epochs
-    zero_block = torch.from_numpy(stats.normalize_actions(np.zeros(model_cfg.action_dim, dtype=np.float32)))
     for epoch in range(start_epoch, last_epoch + 1):
         epoch_start = time.monotonic()
         train_losses, n_batches, cut = _train_epoch(wrapped, model, optimizer, epoch_windows, cfg, epoch, ctx,
-                                                    budget, options.progress, zero_block)
+                                                    budget, options.progress)
         val_losses = evaluate(model, val_windows, cfg.batch_size, ctx, cfg.seed)
         extra = {} if extra_val is None else \
             {"val_extra_rollout": evaluate(model, extra_val, cfg.batch_size, ctx, cfg.seed)[3]}

@@ -1,12 +1,13 @@
-"""Training windows whose history looks like the start of an evaluation episode.
+"""A window's history as an evaluation episode's start gives it (`lab probe-predictor`).
 
 At an episode's start the planner has one real frame, and the evaluation fills the history the
 model wants the way ``wag_plan/evaluation/loop.py`` documents: the missing frames repeat the first
 real one and the missing action blocks are the zero relative action ("the agent stood still").
-With the published CEM three plan calls in four are made from such a history (201 calls for 150
-episodes, the first of each padded), yet a predictor that reads T_h > 1 frames never meets one in
-the expert's windows, where the agent is always moving. ``TrainConfig.history_padding`` pads that
-share of each batch's windows the same way, at a random depth.
+With the published CEM three plan calls in four are made from such a history (the first of each
+episode), which no expert window shows. ``pad_history`` rebuilds it from a dataset window, so the
+probe can measure how much worse a predictor that reads T_h > 1 frames does there. (Training on
+such windows as well, `train --history-padding`, gave no measurable gain and was removed: git
+ad1c379, docs/EXPERIMENTS.md "The history an evaluation episode starts with".)
 """
 
 from __future__ import annotations
@@ -15,17 +16,6 @@ import torch
 from torch import Tensor
 
 from wag_plan.model.rollout import WindowBatch
-
-
-def draw_padding(batch: int, history_len: int, share: float, generator: torch.Generator) -> Tensor:
-    """How many history frames each window loses: (batch,) int64, 0 for a share ``1 - share`` of
-    the windows, else uniform in 1 .. T_h - 1 (the evaluation's first plan loses T_h - 1, a
-    replanned one at t = 5 env steps loses 1)."""
-    if history_len < 2 or share <= 0.0:
-        return torch.zeros(batch, dtype=torch.int64)
-    padded = torch.rand(batch, generator=generator) < share
-    depth = torch.randint(1, history_len, (batch,), generator=generator)
-    return torch.where(padded, depth, torch.zeros_like(depth))
 
 
 def pad_history(window: WindowBatch, padding: Tensor, zero_block: Tensor) -> WindowBatch:

@@ -1,4 +1,4 @@
-"""Training windows padded as at an evaluation episode's start (TrainConfig.history_padding)."""
+"""A window's history as an evaluation episode's start gives it (wag_plan/lab/start_history.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 from wag_plan.evaluation.config import ProtocolConfig
 from wag_plan.evaluation.loop import EpisodeTrace, build_request
 from wag_plan.model.rollout import WindowBatch
-from wag_plan.training.history_padding import draw_padding, pad_history
+from wag_plan.lab.start_history import pad_history
 
 F, TH, TP = 5, 3, 2
 
@@ -58,12 +58,3 @@ def test_padding_zero_leaves_a_window_as_it_was_and_the_zero_block_is_the_one_gi
     assert torch.equal(padded.actions[1, 0], zero_block) and torch.equal(padded.actions[1, 1], zero_block)
     assert torch.equal(padded.slots[1, 0], batch.slots[1, 2]) and torch.equal(padded.slots[1, 1], batch.slots[1, 2])
     assert torch.equal(batch.slots[1, 0], window.slots[0, 0])  # the input is not modified
-
-
-def test_draw_padding_keeps_its_share_its_range_and_its_seed() -> None:
-    draws = draw_padding(20000, TH, 0.4, torch.Generator().manual_seed(3))
-    assert abs(float((draws > 0).float().mean()) - 0.4) < 0.02
-    assert set(draws.unique().tolist()) == {0, 1, 2}
-    assert torch.equal(draws, draw_padding(20000, TH, 0.4, torch.Generator().manual_seed(3)))
-    assert not draw_padding(100, TH, 0.0, torch.Generator()).any()
-    assert not draw_padding(100, 1, 1.0, torch.Generator()).any()  # one frame: nothing to pad
