@@ -245,4 +245,3 @@ def test_a_run_saved_before_precision_existed_resumes_as_float32(data_dir: Path,
 def test_an_unknown_precision_is_refused_by_name() -> None:
     with pytest.raises(ValueError, match="precision must be one of"):
         TrainConfig(precision="float16")
-

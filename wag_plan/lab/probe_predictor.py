@@ -120,7 +120,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     # The history of an evaluation episode's first plan: T_h - 1 frames lost to the episode's start.
     zero_block = torch.from_numpy(loaded.stats.normalize_actions(np.zeros(cfg.action_dim, dtype=np.float32)))
     from_start = pad_history(batch, torch.full((n,), th - 1), zero_block)
-    at_start = model.rollout(*from_start.rollout_inputs(th)[:3], future_actions)
+    at_start = model.rollout(*from_start.rollout_inputs(th))  # the future blocks are the recorded ones
     true_slots, true_proprio = batch.slots[:, th:], batch.proprio[:, th:]
     copy_slots = batch.slots[:, th - 1:th].expand_as(true_slots)
     copy_proprio = batch.proprio[:, th - 1:th].expand_as(true_proprio)

@@ -23,10 +23,9 @@ def pad_history(window: WindowBatch, padding: Tensor, zero_block: Tensor) -> Win
     (slots and proprio) and the blocks between them by ``zero_block``, the zero relative action
     as the model's statistics z-score it (10,). padding: (batch,) int64 in 0 .. T_h - 1; the
     frames from ``padding[i]`` on and every later block are unchanged."""
-    first_real = padding.clamp(min=0)
     rows = torch.arange(padding.shape[0])
     slots, proprio, actions = window.slots.clone(), window.proprio.clone(), window.actions.clone()
-    kept_slots, kept_proprio = window.slots[rows, first_real], window.proprio[rows, first_real]
+    kept_slots, kept_proprio = window.slots[rows, padding], window.proprio[rows, padding]
     for j in range(int(padding.max().item()) if padding.numel() else 0):
         lost = padding > j  # frame j and block j (frame j -> j + 1) lie before the first real frame
         slots[:, j] = torch.where(lost[:, None, None], kept_slots, slots[:, j])
