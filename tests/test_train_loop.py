@@ -245,3 +245,29 @@ def test_a_run_saved_before_precision_existed_resumes_as_float32(data_dir: Path,
 def test_an_unknown_precision_is_refused_by_name() -> None:
     with pytest.raises(ValueError, match="precision must be one of"):
         TrainConfig(precision="float16")
+
+
+def test_epoch_batches_caps_every_epoch_and_a_resume_must_keep_it(data_dir: Path, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    whole = train(_options(data_dir, tmp_path / "whole", epochs=1))
+    capped = train(_options(data_dir, tmp_path / "capped", epochs=2, epoch_batches=2))
+    assert whole.history[0]["batches"] > 2
+    assert [row["batches"] for row in capped.history] == [2, 2]
+    out = tmp_path / "cli"
+    args = ["train", "--data", str(data_dir), "--out", str(out), "--batch-size", "32", *TINY_FLAGS]
+    assert main([*args, "--epochs", "1", "--epoch-batches", "3"]) == 0
+    assert json.loads((out / "log.json").read_text())["train_config"]["epoch_batches"] == 3
+    assert main([*args, "--epochs", "2", "--epoch-batches", "4", "--resume"]) == 2
+    assert "epoch_batches" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="epoch_batches must be >= 1"):
+        TrainConfig(epoch_batches=0)
+
+
+def test_a_run_saved_before_epoch_batches_existed_resumes_with_whole_epochs(data_dir: Path, tmp_path: Path) -> None:
+    train(_options(data_dir, tmp_path / "old", epochs=1))
+    path = tmp_path / "old" / "last.pt"
+    checkpoint = torch.load(path, weights_only=True)
+    del checkpoint["training"]["train_config"]["epoch_batches"]
+    torch.save(checkpoint, path)
+    resumed = train(_options(data_dir, tmp_path / "old", epochs=2, resume=True))
+    assert resumed.history[1]["batches"] == resumed.history[0]["batches"]

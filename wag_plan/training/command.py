@@ -34,7 +34,7 @@ _MLP_FLAGS = {"history_len": "history_len", "pred_len": "pred_len", "frameskip":
 _PREDICTORS: dict[str, tuple[dict[str, str], type]] = {
     "wag": (_WAG_FLAGS, WagConfig), "cjepa": (_CJEPA_FLAGS, CJepaConfig), "mlp": (_MLP_FLAGS, MlpConfig)}
 _TRAIN_FLAGS = ("epochs", "batch_size", "lr_predictor", "lr_proprio", "lr_action", "weight_decay", "grad_clip",
-                "seed", "lr_schedule", "lr_final", "precision")
+                "seed", "lr_schedule", "lr_final", "precision", "epoch_batches")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -82,6 +82,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     defaults = TrainConfig()
     t.add_argument("--epochs", type=int, default=defaults.epochs)
     t.add_argument("--batch-size", type=int, default=defaults.batch_size, help="global batch")
+    t.add_argument("--epoch-batches", type=int, default=defaults.epoch_batches, metavar="N",
+                   help="an epoch is at most N global batches, the first of its shuffled ones (default: all): "
+                        "runs on datasets of different sizes then train the same steps on the same schedule")
     t.add_argument("--lr-predictor", type=float, default=defaults.lr_predictor)
     t.add_argument("--lr-proprio", type=float, default=defaults.lr_proprio)
     t.add_argument("--lr-action", type=float, default=defaults.lr_action)

@@ -28,7 +28,10 @@ class TrainConfig:
     Gradients are clipped to norm ``grad_clip`` (0 = off) against the rare spike
     of a recurrent model. ``precision="bfloat16"`` runs the training forward and backward under
     bfloat16 autocast (weights, optimiser state, validation and checkpoints stay float32): on a CPU
-    with AVX512-BF16 or AMX, or a GPU, a wide WaG trains faster (docs/EXPERIMENTS.md); on other CPUs slower."""
+    with AVX512-BF16 or AMX, or a GPU, a wide WaG trains faster (docs/EXPERIMENTS.md); on other CPUs slower.
+    ``epoch_batches``: an epoch is at most this many global batches, the first of its shuffled ones
+    (None: every full batch), so that runs on datasets of different sizes take the same steps on the
+    same schedule (data-volume curves)."""
 
     epochs: int = 30
     batch_size: int = 256
@@ -41,10 +44,13 @@ class TrainConfig:
     lr_schedule: LrSchedule = "constant"
     lr_final: float = 0.1  # cosine only: the last step's rate, as a fraction of the base rate
     precision: Precision = "float32"
+    epoch_batches: int | None = None
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if self.epoch_batches is not None and self.epoch_batches < 1:
+            raise ValueError(f"epoch_batches must be >= 1 (or None: whole epochs), got {self.epoch_batches}")
         for name in ("lr_predictor", "lr_proprio", "lr_action"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

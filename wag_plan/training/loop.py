@@ -185,7 +185,7 @@ def _train_epoch(wrapped: nn.Module, model: LatentPredictor, optimizer: torch.op
     """One pass over the epoch's batches. Returns mean losses, batches done, whether cut short."""
     model.train()
     torch.manual_seed(derived_seed(_TAG_TORCH, cfg.seed, epoch, ctx.rank))
-    batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch)
+    batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch)[:cfg.epoch_batches]
     sums = torch.zeros(4, dtype=torch.float64, device=ctx.device)
     bar = tqdm(batches, desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=not (progress and ctx.is_main),
                leave=False, mininterval=1.0)
@@ -220,8 +220,9 @@ def _check_resumable(path: Path, checkpoint: dict[str, Any], options: TrainOptio
     # As loaded: a field the checkpoint predates takes its default, as it does in the model.
     check_config_matches(path, config_from_dict(checkpoint["config"]).to_dict(), options.model.to_dict())
     check_resumable_checkpoint(path, checkpoint, encoder_hash, stats)
-    # Runs saved before the schedule existed trained at constant rates, before --precision in float32.
-    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, "precision": "float32",
+    # Runs saved before the schedule existed trained at constant rates, before --precision in float32,
+    # before --epoch-batches whole epochs.
+    saved = {"lr_schedule": "constant", "lr_final": TrainConfig.lr_final, "precision": "float32", "epoch_batches": None,
              **checkpoint["training"]["train_config"]}
     check_config_matches(path, saved, options.train.identity())
     # Runs saved before these options existed had none of them.
@@ -323,7 +324,8 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
                        "world_size": ctx.world_size, **options.sources(),
                        "extra_windows": None if extra_val is None else len(epoch_windows) - len(train_windows)},
               "epoch_definition": "one pass over all full global batches of the train split's windows (and the "
-                                  "--extra-data train windows, each --extra-repeat times)"}
+                                  "--extra-data train windows, each --extra-repeat times); with --epoch-batches N "
+                                  "the first N of that pass's shuffled batches"}
     budget = _Budget(options.max_minutes, ctx, spent_s=sum(float(row["seconds"]) for row in history))
     # A resumed run whose budget earlier calls already spent trains no further.
     spent = bool(history) and budget.exhausted()
