@@ -55,6 +55,18 @@ def test_probe_reports_copy_baseline_and_action_effect(tmp_path: Path, capsys) -
     for name, rows in by_step.items():
         assert len(rows) == result["config"]["pred_len"] and rows[-1] == result["poses_at_last_step"][name]
     assert by_step["copy"][0] != by_step["copy"][-1]  # each step is read against its own frame
+    # The objective per block: its mean over the blocks is the whole rollout's loss, by hand for the copy.
+    losses = result["rollout_loss_by_step"]
+    assert set(losses) == {"predicted", "predicted_at_start", "copy"}
+    assert all(len(v) == result["config"]["pred_len"] for v in losses.values())
+    assert losses["predicted_at_start"] != losses["predicted"]
+    tokens = result["tokens"]
+    for name in ("predicted", "copy"):
+        column = "pred_mse" if name == "predicted" else "copy_mse"
+        whole = np.mean([tokens[t][column] for t in ("background", "goal_zone", "block", "agent")]) + \
+            result["config"]["proprio_loss_weight"] * tokens["proprio"][column]
+        assert np.isclose(np.mean(losses[name]), whole, rtol=1e-5)
+    assert "rollout loss k blocks ahead" in printed
     # Which tokens each token hears: a K-NN graph gives every receiver exactly K distinct others.
     shares = result["neighbour_shares"]
     assert set(shares) == {"history", "future"}

@@ -22,6 +22,9 @@ predicted ones and the copied last history frame; ``poses_by_step`` holds the
 same at every future step (how fast the prediction falls behind). ``predicted_at_start``: the
 same rollout from the history an evaluation episode's first plan sees (T_h - 1 frames lost to the
 start: the first frame repeated, zero actions; ``wag_plan.lab.start_history``).
+``rollout_loss_by_step``: the training objective's L_futu (slots' MSE + proprio weight x the
+proprio's, normalised) of each rollout at each predicted block; their mean over the blocks is the
+log's val_rollout on these windows.
 
 Graph (WaG only): which tokens each token hears. For every receiving token,
 the share of (window, step) pairs in which each other token is among its
@@ -99,6 +102,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
                     split: str = "val", readout_frames: int = 40_000, readout_ridge: float = 1.0) -> dict[str, Any]:
     """The table above as a dict: ``{token: {pred_mse, copy_mse, action_effect}}`` plus counts."""
     from wag_plan.model import load_predictor
+    from wag_plan.model.rollout import future_loss
     from wag_plan.encoders.pose_readout import errors_by_step, fit_frame_readout, future_states
     from wag_plan.training.data import SplitWindows, open_slot_cache
     from wag_plan.lab.start_history import pad_history
@@ -137,6 +141,14 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     tokens["proprio"] = {"pred_mse": mse(recorded.proprio, true_proprio), "copy_mse": mse(copy_proprio, true_proprio),
                          "action_effect": mse(recorded.proprio, shuffled.proprio)}
 
+    def loss_by_step(pred_slots: torch.Tensor, pred_proprio: torch.Tensor) -> list[float]:
+        return [float(future_loss(pred_slots[:, k], pred_proprio[:, k], true_slots[:, k], true_proprio[:, k],
+                                  cfg.proprio_loss_weight)) for k in range(true_slots.shape[1])]
+
+    losses = {"predicted": loss_by_step(recorded.slots, recorded.proprio),
+              "predicted_at_start": loss_by_step(at_start.slots, at_start.proprio),
+              "copy": loss_by_step(copy_slots, copy_proprio)}
+
     # Poses in pixels, through a readout fitted on the train split.
     readout, n_readout = fit_frame_readout(Path(data_dir), slots["train"], loaded.stats, readout_frames, rng,
                                            readout_ridge)
@@ -147,7 +159,7 @@ def probe_predictor(predictor_path: Path, data_dir: Path, windows: int = 512, se
     by_step = {name: errors_by_step(readout, s_.numpy(), p_.numpy(), states) for name, (s_, p_) in sources.items()}
     poses = {name: rows[-1] for name, rows in by_step.items()}
     result = {"predictor": str(predictor_path), "data": str(data_dir), "split": split, "windows": n, "seed": seed,
-              "config": cfg.to_dict(), "tokens": tokens, "readout_frames": n_readout,
+              "config": cfg.to_dict(), "tokens": tokens, "rollout_loss_by_step": losses, "readout_frames": n_readout,
               "poses_at_last_step": poses, "poses_by_step": by_step}
     if cfg.to_dict()["predictor"] == "wag":
         result["neighbour_shares"] = neighbour_shares(model, tuple(history), future_actions,
@@ -177,6 +189,10 @@ def _run(args: argparse.Namespace) -> int:
               f"{by_step['encoder'][k]['block_px']:6.1f} px, within success "
               f"{by_step['predicted'][k]['within_success']:.1%} / {by_step['copy'][k]['within_success']:.1%} / "
               f"{by_step['encoder'][k]['within_success']:.1%}")
+    losses = result["rollout_loss_by_step"]
+    print("rollout loss k blocks ahead (L_futu; predicted / from an episode start's history / copied last frame): "
+          + ", ".join(f"k = {k + 1}: {losses['predicted'][k]:.5f} / {losses['predicted_at_start'][k]:.5f} / "
+                      f"{losses['copy'][k]:.5f}" for k in range(steps)))
     if steps and result["config"]["history_len"] > 1:
         row = by_step["predicted_at_start"]
         print("the block k blocks ahead from an episode start's history (the first frame repeated, zero actions; "
