@@ -91,6 +91,27 @@ def test_check_exploitation_reports_the_pose_gap_of_the_plan(checkpoint, tmp_pat
         assert gap[key] == pytest.approx(value)
 
 
+def test_the_pose_gap_of_an_ensemble_reads_its_last_predicted_step(checkpoint, tmp_path):
+    """An ensemble's rollout returns every step whatever final_only asks: the gap must still read the
+    last. Two copies of one predictor predict what it predicts alone, so the gaps agree; the
+    predictor's weights are perturbed so that its blocks move the state (untrained, it copies it)."""
+    import torch
+
+    moving = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, moving)
+    raw = torch.load(moving / "mlp.pt", weights_only=True)
+    g = torch.Generator().manual_seed(0)
+    raw["state_dict"] = {k: v + 0.05 * torch.randn(v.shape, generator=g) if v.is_floating_point() else v
+                         for k, v in raw["state_dict"].items()}
+    save_torch_atomic(moving / "mlp.pt", raw)
+    flags = ["lab", "check-exploitation", "--model", "mlp", "--checkpoint", str(moving), "--seed", "0",
+             "--episodes", "3", "--samples", "8", "--elites", "2", "--iterations", "2", "--rank-candidates", "0"]
+    assert main([*flags, "--json", str(tmp_path / "alone.json")]) == 0
+    assert main([*flags, "--ensemble", str(moving / "mlp.pt"), "--json", str(tmp_path / "pair.json")]) == 0
+    alone, pair = (json.loads((tmp_path / name).read_text())["records"] for name in ("alone.json", "pair.json"))
+    np.testing.assert_allclose([r["predicted_pose"] for r in pair], [r["predicted_pose"] for r in alone], atol=1e-3)
+
+
 def test_the_pose_gap_reads_encoded_latents_exactly_and_executes_the_plan(checkpoint):
     """The decoder returns an encoded state's own pose, and the simulator half of the gap is where the
     plan truly ends: the recorded actions end at the goal (within 2 px, 0.02 rad)."""
