@@ -232,14 +232,17 @@ def test_bfloat16_training_learns_keeps_float32_weights_and_resumes_only_in_its_
         train(_options(data_dir, tmp_path / "bf16", epochs=2, resume=True))
 
 
-def test_a_run_saved_before_precision_existed_resumes_as_float32(data_dir: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("field", ["precision", "epoch_batches"])
+def test_a_run_saved_before_a_training_field_existed_resumes_with_its_default(data_dir: Path, tmp_path: Path,
+                                                                             field: str) -> None:
+    """Runs saved before --precision trained in float32, before --epoch-batches whole epochs."""
     train(_options(data_dir, tmp_path / "old", epochs=1))
     path = tmp_path / "old" / "last.pt"
     checkpoint = torch.load(path, weights_only=True)
-    del checkpoint["training"]["train_config"]["precision"]
+    del checkpoint["training"]["train_config"][field]
     torch.save(checkpoint, path)
     resumed = train(_options(data_dir, tmp_path / "old", epochs=2, resume=True))
-    assert len(resumed.history) == 2
+    assert len(resumed.history) == 2 and resumed.history[1]["batches"] == resumed.history[0]["batches"]
 
 
 def test_an_unknown_precision_is_refused_by_name() -> None:
@@ -261,13 +264,3 @@ def test_epoch_batches_caps_every_epoch_and_a_resume_must_keep_it(data_dir: Path
     assert "epoch_batches" in capsys.readouterr().err
     with pytest.raises(ValueError, match="epoch_batches must be >= 1"):
         TrainConfig(epoch_batches=0)
-
-
-def test_a_run_saved_before_epoch_batches_existed_resumes_with_whole_epochs(data_dir: Path, tmp_path: Path) -> None:
-    train(_options(data_dir, tmp_path / "old", epochs=1))
-    path = tmp_path / "old" / "last.pt"
-    checkpoint = torch.load(path, weights_only=True)
-    del checkpoint["training"]["train_config"]["epoch_batches"]
-    torch.save(checkpoint, path)
-    resumed = train(_options(data_dir, tmp_path / "old", epochs=2, resume=True))
-    assert resumed.history[1]["batches"] == resumed.history[0]["batches"]
