@@ -19,7 +19,7 @@ from wag_plan.model.normalization import NormStats
 from wag_plan.training.config import TrainConfig
 from wag_plan.training.data import SplitWindows, open_slot_cache
 from wag_plan.training.distributed import Distributed
-from wag_plan.training.loop import TrainOptions, evaluate, rollout_loss, train
+from wag_plan.training.loop import TrainOptions, base_learning_rates, evaluate, rollout_loss, train
 
 TINY = WagConfig(mlp_width=32)
 TINY_FLAGS = ["--mlp-width", "32", "--no-progress", "--device", "cpu"]
@@ -261,6 +261,21 @@ def test_epoch_batches_caps_every_epoch_and_a_resume_must_keep_it(data_dir: Path
     assert main([*args, "--epochs", "1", "--epoch-batches", "3"]) == 0
     assert json.loads((out / "log.json").read_text())["train_config"]["epoch_batches"] == 3
     assert main([*args, "--epochs", "2", "--epoch-batches", "4", "--resume"]) == 2
-    assert "epoch_batches" in capsys.readouterr().err
+    assert "'epoch_batches': (3, 4)" in capsys.readouterr().err
     with pytest.raises(ValueError, match="epoch_batches must be >= 1"):
         TrainConfig(epoch_batches=0)
+    too_many = whole.history[0]["batches"] + 1
+    with pytest.raises(ValueError, match=f"--epoch-batches {too_many} is more than the {too_many - 1} full batches"):
+        train(_options(data_dir, tmp_path / "too_many", epochs=1, epoch_batches=too_many))
+
+
+def test_the_cosine_schedule_spans_the_capped_epochs(data_dir: Path, tmp_path: Path) -> None:
+    cfg_flags = dict(lr_schedule="cosine", lr_final=0.05, epoch_batches=2)
+    capped = train(_options(data_dir, tmp_path / "run", epochs=2, **cfg_flags))
+    assert capped.history[-1]["batches"] == 2
+    cfg = TrainConfig(epochs=2, batch_size=32, **cfg_flags)
+    saved = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["training"]["optimizer"]
+    # The last step (epoch 2, step 1) of a capped epoch of 2: the uncapped count would give another rate.
+    base = base_learning_rates(cfg)
+    for group in saved["param_groups"]:
+        assert math.isclose(group["lr"], base[group["name"]] * cfg.lr_factor(2, 1, 2), rel_tol=1e-9)

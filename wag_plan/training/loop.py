@@ -290,6 +290,12 @@ def _train(options: TrainOptions, ctx: Distributed) -> TrainSummary:
             raise ValueError(f"--extra-data's val split has {len(extra_val)} windows of {n_frames} frames; need >= "
                              f"{ctx.world_size}")
 
+    full_batches = len(epoch_windows) // cfg.batch_size
+    if cfg.epoch_batches is not None and cfg.epoch_batches > full_batches:
+        # Silently training fewer steps would break what the cap is for: equal steps across datasets.
+        raise ValueError(f"--epoch-batches {cfg.epoch_batches} is more than the {full_batches} full batches of "
+                         f"{cfg.batch_size} an epoch of this data holds; lower it (at most {full_batches}) or drop it")
+
     torch.manual_seed(cfg.seed)  # same initial weights in every process
     model = build_predictor(model_cfg)
     if options.init_from is not None and not options.resume:
