@@ -158,7 +158,7 @@ def test_mismatched_sizes_are_refused(data, trained):
         enc.encode(state=np.zeros((2, 7), np.float32))
 
 
-def test_cli_trains_reports_and_encodes(data, tmp_path):
+def test_cli_trains_reports_and_encodes(data, tmp_path, capsys):
     out = tmp_path / "enc.pt"
     assert main(["train-encoder", "--kind", "pose", "--data", str(data), "--out", str(out), "--steps", "4",
                  "--batch-size", "8", "--val-every", "4", "--device", "cpu"]) == 0
@@ -171,7 +171,10 @@ def test_cli_trains_reports_and_encodes(data, tmp_path):
             "ruler_block_rotation_spearman"} <= set(rep)
     assert rep["encoder_kind"] == "pose_encoder"
     assert (tmp_path / "ruler.png").stat().st_size > 0 and (tmp_path / "r.png").stat().st_size > 0
-    assert main(["encode", "--data", str(data), "--checkpoint", str(out), "--device", "cpu"]) == 0
+    capsys.readouterr()
+    assert main(["encode", "--data", str(data), "--checkpoint", str(out), "--device", "cpu", "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "slot cache" in captured.out and "encode train" not in captured.err  # no bar with --no-progress
 
 
 def test_ruler_of_exact_pose_slots_is_perfect_on_single_moves():

@@ -86,7 +86,7 @@ def _encode(args: argparse.Namespace) -> int:
     from wag_plan.device import resolve_device
     enc = load_encoder(args.checkpoint, device=resolve_device(args.device))
     t = time.monotonic()
-    root = encode_dataset(args.data, enc, batch_size=args.batch_size)
+    root = encode_dataset(args.data, enc, batch_size=args.batch_size, progress=args.progress)
     meta = json.loads((root / "meta.json").read_text())
     n = sum(meta["rows"].values())
     print(f"slot cache {root} ({n} frames, encoder {meta['encoder_hash']}) ready in {time.monotonic() - t:.1f} s")
@@ -136,11 +136,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_report)
 
     p = subparsers.add_parser("encode", help="cache the slots of every frame of a dataset")
-    p.add_argument("--data", required=True)
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--data", required=True, help="dataset folder; the cache goes to DATA/slots/<encoder hash>/")
+    p.add_argument("--checkpoint", required=True, help="encoder.pt (train-encoder's)")
+    p.add_argument("--batch-size", type=int, default=512, help="frames a forward pass (default 512)")
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="auto")
-    p.add_argument("--threads", type=int)
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.set_defaults(func=_encode)
 
 
